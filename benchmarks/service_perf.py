@@ -121,7 +121,7 @@ class Server:
         import httpx
 
         with open(self.log_path, "ab") as logf:
-            self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1",
+            self.proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--host", "127.0.0.1",
                                           "--port", str(self.port), "--no-demo"], cwd=REPO,
                                          env={**os.environ, **self.env}, stdout=logf, stderr=subprocess.STDOUT)
         t_end = time.monotonic() + 120
@@ -173,7 +173,7 @@ class RssSampler:
 
 
 def _cli(env: dict, *args: str) -> str:
-    out = subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO, env={**os.environ, **env},
+    out = subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env={**os.environ, **env},
                          capture_output=True, text=True, check=True)
     return out.stdout.strip()
 

@@ -6,6 +6,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PHYSREG_DATA_DIR=/data
 WORKDIR /app
 
 COPY pyproject.toml README.md alembic.ini ./
+COPY physreg ./physreg
 COPY solver ./solver
 COPY service ./service
 COPY benchmarks ./benchmarks

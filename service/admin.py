@@ -1,26 +1,38 @@
-"""``physreg admin``: create-team (prints the token once), import bundles, release hidden suites."""
+"""``physreg admin``: create-team (prints the token once), import bundles, release hidden suites.
+
+Admin commands leave the schema alone unless it is behind the migrations' head; then they
+migrate and say so on stderr.
+"""
 from __future__ import annotations
 
 import logging
 import sys
 
 from sqlalchemy import select
+from sqlalchemy.engine import make_url
 
 from . import crud
 from .config import Settings
-from .db import make_engine, make_session_factory, migrate, writing
+from .db import ensure_schema, make_engine, make_session_factory, writing
 from .models import Team
 
 log = logging.getLogger(__name__)
 
 
+def database_label(url: str) -> str:
+    """The database URL as a person can check it, password hidden."""
+    return make_url(url).render_as_string(hide_password=True)
+
+
 def admin_command(args, settings: Settings | None = None) -> int:
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    migrate(settings.database_url)
+    note = ensure_schema(settings.database_url)
+    if note:
+        print(f"physreg admin: {note}", file=sys.stderr)
     cmd = args.admin_command
     if cmd == "import":
-        from .server import register_cases
+        from .registry import register_cases
 
         done = register_cases(settings, args.paths)
         for cid in done:
@@ -34,11 +46,14 @@ def admin_command(args, settings: Settings | None = None) -> int:
         with writing(make_session_factory(engine)()) as s:
             if cmd == "create-team":
                 if s.scalar(select(Team).where(Team.name == args.name)) is not None:
-                    print(f"team {args.name!r} already exists", file=sys.stderr)
+                    print(f"team {args.name!r} already exists in {database_label(settings.database_url)}",
+                          file=sys.stderr)
                     return 1
                 _, token = crud.create_team(s, args.name)
                 s.commit()
-                print(f"created team {args.name}; this token is shown once:", file=sys.stderr)
+                print(f"created team {args.name} in database {database_label(settings.database_url)} "
+                      f"(data dir {settings.data_dir}); run the server with the same PHYSREG_DATA_DIR / "
+                      "PHYSREG_DATABASE_URL. This token is shown once:", file=sys.stderr)
                 print(token)
                 return 0
             if cmd == "release":

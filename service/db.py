@@ -83,3 +83,27 @@ def migrate(url: str, revision: str = "head") -> None:
     from alembic import command
 
     command.upgrade(alembic_config(url), revision)
+
+
+def schema_revisions(url: str) -> tuple[str | None, str]:
+    """(revision the database is at, or None for an empty one; the migrations' head revision)."""
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(alembic_config(url)).get_current_head()
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            current = MigrationContext.configure(conn).get_current_revision()
+    finally:
+        engine.dispose()
+    return current, head
+
+
+def ensure_schema(url: str) -> str | None:
+    """Migrate only when the schema is behind the migrations' head; returns a message saying so, else None."""
+    current, head = schema_revisions(url)
+    if current == head:
+        return None
+    migrate(url)
+    return f"database schema was at {current or 'empty'}, migrated to {head}"

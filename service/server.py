@@ -5,9 +5,9 @@ import argparse
 import logging
 import time
 
-from . import crud
 from .config import Settings
-from .db import make_engine, make_session_factory, migrate, writing
+from .db import make_engine, migrate
+from .registry import register_cases
 
 log = logging.getLogger(__name__)
 
@@ -27,29 +27,6 @@ def wait_for_database(url: str, timeout_s: float = 30.0) -> None:
                 time.sleep(1.0)
     finally:
         engine.dispose()
-
-
-def register_cases(settings: Settings, paths=None) -> list[str]:
-    """Register every bundle under the given paths (default <DATA_DIR>/cases/**.h5). Idempotent."""
-    from solver.bundle import BundleError
-
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    done = []
-    try:
-        for root in paths or [settings.cases_dir]:
-            for p in crud.bundle_paths(root):
-                with writing(factory()) as s:
-                    try:
-                        case = crud.register_bundle(s, p)
-                        s.commit()
-                        done.append(case.case_id)
-                    except (BundleError, KeyError, ValueError, OSError) as exc:
-                        s.rollback()
-                        log.error("skipping %s: %s", p, exc)
-    finally:
-        engine.dispose()
-    return done
 
 
 def build_demo(settings: Settings) -> None:

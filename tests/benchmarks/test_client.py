@@ -26,7 +26,7 @@ def _free_port() -> int:
 
 
 def _cli(env, *args, check=True):
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=120, check=check)
 
 
@@ -41,7 +41,7 @@ def server(tmp_path_factory):
     port = _free_port()
     env = {**os.environ, "PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{data}/physreg.db",
            "PHYSREG_BROKER_URL": "", "PHYSREG_EMBEDDED_MODE": "thread"}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-demo", "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--no-demo", "--port", str(port)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:

@@ -69,7 +69,7 @@ def redis_env():
 def celery_worker(redis_env, data_dir: Path, db_url: str, log_path: Path):
     env = {**os.environ, **redis_env["env"], "PHYSREG_DATA_DIR": str(data_dir), "PHYSREG_DATABASE_URL": db_url}
     with open(log_path, "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], cwd=REPO, env=env,
+        proc = subprocess.Popen([sys.executable, "-m", "physreg", "worker"], cwd=REPO, env=env,
                                 stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         yield proc
@@ -208,7 +208,7 @@ def test_worker_without_broker_runs_the_embedded_worker(fresh_db, data_dir, tmp_
            "PHYSREG_SWEEP_INTERVAL_S": "0.5"}
     log_path = tmp_path / "embedded.log"
     with open(log_path, "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "worker"], cwd=REPO, env=env, stdout=log,
+        proc = subprocess.Popen([sys.executable, "-m", "physreg", "worker"], cwd=REPO, env=env, stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True)
     try:
         wait_for(lambda: _sub(factory, sid).status in ("scored", "failed"), timeout=30)

@@ -58,3 +58,18 @@ def test_admin_routes_need_the_admin_token(fresh_db, data_dir):
         token = r.json()["token"]
         m = client.post("/api/v1/methods", json={"name": "a"}, headers={"Authorization": f"Bearer {token}"})
         assert m.status_code == 201 and m.json()["team"] == "x"
+
+
+def test_admin_migrates_only_a_schema_that_is_behind(data_dir, capsys):
+    """An empty database is migrated and the command says so; at head, nothing is said or migrated."""
+    from service.db import schema_revisions
+
+    url = f"sqlite:///{data_dir / 'admin.db'}"
+    settings = make_settings(data_dir, url)
+    assert schema_revisions(url)[0] is None
+    assert admin_command(argparse.Namespace(admin_command="create-team", name="a"), settings) == 0
+    err = capsys.readouterr().err
+    current, head = schema_revisions(url)
+    assert current == head and f"migrated to {head}" in err and "admin.db" in err  # names the database it wrote
+    assert admin_command(argparse.Namespace(admin_command="create-team", name="b"), settings) == 0
+    assert "migrated" not in capsys.readouterr().err

@@ -1,0 +1,1 @@
+"""The ``physreg`` command: a thin loader of sub-commands registered by the packages as plug-ins."""

@@ -1,0 +1,5 @@
+import sys
+
+from physreg.cli import main
+
+sys.exit(main())

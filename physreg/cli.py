@@ -1,0 +1,47 @@
+"""``physreg``: one entry point whose sub-commands come from plug-ins (DESIGN.md, "Command line").
+
+Each package registers its own commands through the entry-point group ``physreg.commands``, as
+pytest and Flask plug-ins do: an entry point names a callable ``register(sub)`` that adds its
+parsers to the argparse sub-parsers action ``sub`` and sets ``func=handler`` on each, where
+``handler(args) -> int`` is the exit code. This loader imports no package's CLI by name, and the
+packages import neither this loader nor each other's CLI. Handlers import their implementation
+lazily, so ``physreg verify`` never loads the web stack and ``physreg serve`` never loads matplotlib.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from importlib.metadata import entry_points
+
+GROUP = "physreg.commands"
+log = logging.getLogger(__name__)
+
+
+def build_parser(plugins=None) -> argparse.ArgumentParser:
+    """The top-level parser with every registered plug-in's sub-commands (``plugins``: entry points, default all)."""
+    p = argparse.ArgumentParser(prog="physreg", description="PhysReg Bench: physically based registration benchmark")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    eps = sorted(entry_points(group=GROUP) if plugins is None else plugins, key=lambda e: e.name)
+    if not eps:
+        raise SystemExit(f"physreg: no sub-command is registered in entry-point group {GROUP!r}; "
+                         "reinstall the package (pip install -e .)")
+    for ep in eps:
+        before = set(sub.choices)
+        ep.load()(sub)
+        for name in set(sub.choices) - before:
+            if sub.choices[name].get_default("func") is None:
+                raise RuntimeError(f"plug-in {ep.name!r} ({ep.value}) registered {name!r} without a handler (func)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""The solver's ``physreg`` sub-commands: ``build``, ``build-suite`` and ``verify`` (plug-in, see physreg.cli)."""
+from __future__ import annotations
+
+
+def _build_suite(args) -> int:
+    from .suites import build_suite_command
+
+    return build_suite_command(args)
+
+
+def _build(args) -> int:
+    from .pipeline import build_command
+
+    return build_command(args)
+
+
+def _verify(args) -> int:
+    from .verify import verify_command
+
+    return verify_command(args)
+
+
+def register(sub) -> None:
+    """Add the solver's sub-commands to the argparse sub-parsers action ``sub``."""
+    s = sub.add_parser("build-suite", help="precompute a named suite of cases")
+    s.add_argument("name", help="suite name, e.g. pelvis-quick or pelvis-v1")
+    s.add_argument("--out", default=None, help="output folder (default <DATA_DIR>/cases)")
+    s.add_argument("--force", action="store_true", help="rebuild cases that already exist")
+    s.add_argument("--json", action="store_true", help="print one JSON summary object")
+    s.set_defaults(func=_build_suite)
+
+    s = sub.add_parser("build", help="build one case from a scene file (YAML or JSON)")
+    s.add_argument("scene")
+    s.add_argument("--out", required=True, help="output folder; the bundle goes to OUT/<suite>/<case_id>.h5")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=_build)
+
+    s = sub.add_parser("verify", help="physics verification; exits non-zero on failure")
+    s.add_argument("--json", action="store_true")
+    s.add_argument("--quick", action="store_true", help="coarse levels only (as the tests run them)")
+    s.add_argument("--plot", default=None,
+                   help="write the Lamé convergence chart to this PNG (and the pelvis chart beside it)")
+    s.set_defaults(func=_verify)
