@@ -69,11 +69,9 @@ def default_cache(settings: Settings) -> TruthCache:
 
 
 def _diagnose(truth, field, path: Path, filename: str, declared, scores: dict) -> list:
-    """Warnings from service.diagnostics (public cases only; absent module: none)."""
-    try:
-        from service.diagnostics import diagnose
-    except ImportError:
-        return []
+    """Warnings from service.diagnostics (public cases only)."""
+    from service.diagnostics import diagnose
+
     try:
         return list(diagnose(truth, field=field, declared=declared, path=path, filename=filename, scores=scores) or [])
     except Exception as exc:  # noqa: BLE001 - a diagnostic never fails a submission
