@@ -5,6 +5,7 @@ import logging
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
+from fastapi_offline import FastAPIOffline
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session, sessionmaker
@@ -83,7 +84,8 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
             if owned_engine is not None:
                 owned_engine.dispose()
 
-    app = FastAPI(title="PhysReg Bench", version="0.1.0", lifespan=lifespan,
+    # Swagger UI and ReDoc from files the package ships: /docs works without internet access.
+    app = FastAPIOffline(title="PhysReg Bench", version="0.1.0", lifespan=lifespan,
                   description="Physically based validation of deformable image registration: download cases, "
                               "upload recovered displacement fields, read per-region scores and the leaderboard. "
                               "Errors are `{\"error\": {\"code\", \"message\", \"hint\"}}`.")
