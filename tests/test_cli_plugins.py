@@ -47,3 +47,11 @@ def test_verify_help_does_not_load_the_web_stack():
             "print(sorted(m for m in ('fastapi', 'sqlalchemy', 'matplotlib', 'SimpleITK') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_version_and_defaults_in_help():
+    out = subprocess.run([sys.executable, "-m", "physreg", "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("physreg ")
+    out = subprocess.run([sys.executable, "-m", "physreg", "serve", "--help"], capture_output=True, text=True,
+                         timeout=60)
+    assert "(default: 127.0.0.1)" in out.stdout and "(default: 8000)" in out.stdout
