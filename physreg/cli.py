@@ -43,7 +43,7 @@ def _show_defaults(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = DefaultsFormatter
     for action in parser._actions:
         if action.help is None and action.option_strings and action.default not in (None, False):
-            action.help = " "  # argparse formats no help line at all for an option without help
+            action.help = "(default: %(default)s)"
         if isinstance(action, argparse._SubParsersAction):
             for child in action.choices.values():
                 _show_defaults(child)
