@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.deps import ApiError
-from .api.routes import admin, cases, health, leaderboard, methods, pages, submissions, suites
+from .api.routes import admin, case_pages, cases, health, leaderboard, methods, pages, submissions, suites
 from .config import Settings
 from .db import make_engine, make_session_factory
 from .ingest import IngestError
@@ -105,6 +105,7 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
                            allow_headers=["Authorization", "Content-Type"])
     app.include_router(health.router)
     app.include_router(pages.router)
+    app.include_router(case_pages.router)
     for r in (suites.router, cases.router, methods.router, submissions.router, leaderboard.router, admin.router):
         app.include_router(r, prefix=API_PREFIX)
     return app
