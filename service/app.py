@@ -95,6 +95,9 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     from .leaderboard import BoardCache
 
     app.state.board_cache = BoardCache(settings.leaderboard_cache_s)
+    from .observability import RequestIdMiddleware, metrics_registry
+
+    app.state.metrics = metrics_registry(session_factory)
     _install_error_handlers(app)
     # Added first, so it sits inside any middleware added below (CORS headers still apply to it).
     app.add_middleware(leaderboard.FastPath, path=API_PREFIX + leaderboard.router.prefix)
@@ -103,6 +106,7 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
 
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
+    app.add_middleware(RequestIdMiddleware)  # outermost: every log line of a request carries its id
     app.include_router(health.router)
     app.include_router(pages.router)
     app.include_router(case_pages.router)

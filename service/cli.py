@@ -4,28 +4,31 @@ from __future__ import annotations
 import logging
 
 
-def _quiet_alembic() -> None:
+def _setup_logging() -> None:
+    from .observability import configure_logging
+
+    configure_logging()  # request and submission ids on every line; JSON with PHYSREG_LOG_JSON=1
     logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)  # one line per plugin otherwise
 
 
 def _serve(args) -> int:
     from .server import serve_command
 
-    _quiet_alembic()
+    _setup_logging()
     return serve_command(args)
 
 
 def _worker(args) -> int:
     from .worker import worker_command
 
-    _quiet_alembic()
+    _setup_logging()
     return worker_command(args)
 
 
 def _admin(args) -> int:
     from .admin import admin_command
 
-    _quiet_alembic()
+    _setup_logging()
     return admin_command(args)
 
 

@@ -14,6 +14,7 @@ from . import crud
 from .config import Settings
 from .db import writing
 from .models import Submission, utcnow
+from .observability import bind_submission_id
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +80,7 @@ def _diagnose(truth, field, path: Path, filename: str, declared, scores: dict) -
         return [{"code": "diagnostics_failed", "message": f"diagnostics could not run: {exc}"}]
 
 
+@bind_submission_id
 def process_submission(submission_id: int, session_factory: sessionmaker[Session], settings: Settings,
                        cache: TruthCache | None = None) -> None:
     """Score one submission. Idempotent: scored/failed submissions and live leases are left alone.

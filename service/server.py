@@ -65,5 +65,9 @@ def serve_command(args) -> int:
     prepare(settings, demo=not getattr(args, "no_demo", False))
     app = create_app(settings)
     log.info("serving on http://%s:%s (docs at /docs)", args.host, args.port)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log)
+    from .observability import json_logs_enabled
+
+    # JSON logs: uvicorn's loggers propagate to the root handler instead of using their own format
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log,
+                **({"log_config": None} if json_logs_enabled() else {}))
     return 0

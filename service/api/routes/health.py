@@ -1,17 +1,19 @@
+"""Liveness (/healthz), readiness (/readyz) and Prometheus metrics (/metrics)."""
 from __future__ import annotations
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from sqlalchemy import func, select
 
 from ...models import Case
+from ...observability import readiness
 from ...schemas import Health
-from ..deps import SessionDep, SettingsDep
+from ..deps import SessionDep, SessionFactoryDep, SettingsDep
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=Health, summary="Liveness and readiness",
+@router.get("/healthz", response_model=Health, summary="Liveness: the process answers and reads its database",
             responses={503: {"description": "database unreachable"}})
 def healthz(request: Request, session: SessionDep, settings: SettingsDep):
     try:
@@ -20,3 +22,21 @@ def healthz(request: Request, session: SessionDep, settings: SettingsDep):
         return JSONResponse({"status": "unavailable", "database": str(exc)[:200], "worker": "", "cases": 0}, 503)
     worker = "celery" if settings.broker_url else ("embedded" if request.app.state.worker else "none")
     return Health(status="ok", database="ok", worker=worker, cases=n)
+
+
+@router.get("/readyz", summary="Readiness: database, broker (if configured) and data dir",
+            responses={200: {"content": {"application/json": {"example": {
+                "status": "ready", "checks": {"database": "ok", "data_dir": "ok"}}}}},
+                503: {"description": "a dependency is down; `checks` names it and why"}})
+def readyz(factory: SessionFactoryDep, settings: SettingsDep):
+    checks = readiness(factory, settings)
+    ok = all(v == "ok" for v in checks.values())
+    return JSONResponse({"status": "ready" if ok else "not_ready", "checks": checks}, status_code=200 if ok else 503)
+
+
+@router.get("/metrics", summary="Prometheus metrics: submissions by status, queue depth, cases, scoring latency",
+            response_class=Response)
+def metrics(request: Request):
+    from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+    return Response(generate_latest(request.app.state.metrics), media_type=CONTENT_TYPE_LATEST)
