@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.deps import ApiError
+from .api.errors import error_body, http_status
 from .api.routes import admin, cases, health, leaderboard, methods, pages, submissions, suites
 from .config import Settings
 from .db import make_engine, make_session_factory
@@ -24,14 +25,10 @@ ERROR_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "
                422: "invalid_request", 429: "rate_limited"}
 
 
-def error_body(code: str, message: str, hint: str = "") -> dict:
-    return {"error": {"code": code, "message": message, "hint": hint}}
-
-
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(IngestError)
     async def _ingest(_: Request, exc: IngestError):
-        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=exc.status)
+        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=http_status(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):

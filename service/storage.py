@@ -16,21 +16,19 @@ from typing import AsyncIterator
 
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from .ingest import IngestError, detect_format
+from .ingest import IngestError, detect_format, suffix_of
 
 log = logging.getLogger(__name__)
 
 FILE_FIELD = "field"
 MAX_FORM_FIELD_BYTES = 64 * 1024
 MAX_FORM_FIELDS = 32
-# Longest first, so .nii.gz wins over .gz-less .nii; the stored name keeps the suffix readers key on.
-SUFFIXES = (".nii.gz", ".nii", ".mha", ".mhd", ".nrrd", ".nhdr", ".hdf5", ".h5", ".npz", ".npy")
 
 
 class UploadTooLarge(IngestError):
     def __init__(self, limit: int):
         super().__init__("too_large", f"upload exceeds the limit of {limit / 2**20:.1f} MiB",
-                         "send a float32 field on the case grid; gzip-compressed NIfTI is smaller", 413)
+                         "send a float32 field on the case grid; gzip-compressed NIfTI is smaller")
 
 
 @dataclass
@@ -47,14 +45,6 @@ class ReceivedUpload:
             self.path.unlink()
         except FileNotFoundError:
             pass
-
-
-def suffix_of(filename: str) -> str:
-    name = filename.lower()
-    for s in SUFFIXES:
-        if name.endswith(s):
-            return s
-    return ""
 
 
 class _Receiver:
@@ -99,7 +89,7 @@ class _Receiver:
         self._name = name
         if b"filename" in opts and name == FILE_FIELD:
             if self.upload is not None:
-                raise IngestError("duplicate_field", "more than one file in the form", "send exactly one field=@FILE", 422)
+                raise IngestError("duplicate_field", "more than one file in the form", "send exactly one field=@FILE")
             filename = Path(opts[b"filename"].decode("utf-8", "replace")).name or "upload"
             fmt = detect_format(filename)  # 415 before a byte is stored
             self.tmp_dir.mkdir(parents=True, exist_ok=True)
@@ -108,10 +98,10 @@ class _Receiver:
             self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="")
         elif b"filename" in opts:
             raise IngestError("unexpected_file", f"file in form field {name!r}; the field file goes in 'field'",
-                              "send the displacement field as -F field=@FILE", 422)
+                              "send the displacement field as -F field=@FILE")
         else:
             if len(self.fields) >= MAX_FORM_FIELDS:
-                raise IngestError("too_many_fields", "too many form fields", "", 422)
+                raise IngestError("too_many_fields", "too many form fields", "")
             self._buf = bytearray()
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
@@ -125,7 +115,7 @@ class _Receiver:
         elif self._buf is not None:
             self._buf += data[start:end]
             if len(self._buf) > MAX_FORM_FIELD_BYTES:
-                raise IngestError("field_too_large", f"form field {self._name!r} is too large", "", 413)
+                raise IngestError("field_too_large", f"form field {self._name!r} is too large", "")
 
     def on_part_end(self) -> None:
         if self._fh is not None:
@@ -150,7 +140,7 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
     boundary = opts.get(b"boundary")
     if ctype != b"multipart/form-data" or not boundary:
         raise IngestError("not_multipart", "the request body must be multipart/form-data",
-                          "curl -F field=@FILE -F method=NAME ...", 415)
+                          "curl -F field=@FILE -F method=NAME ...")
     rx = _Receiver(tmp_dir, limit)
     parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES)
     try:
@@ -165,13 +155,13 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
         rx.abort()
         if "max_size" in str(exc) or "exceed" in str(exc).lower():
             raise UploadTooLarge(limit) from exc
-        raise IngestError("bad_multipart", f"malformed multipart body: {exc}", "let curl or httpx build the form", 400) from exc
+        raise IngestError("bad_multipart", f"malformed multipart body: {exc}", "let curl or httpx build the form") from exc
     if rx._fh is not None:  # body ended inside the file part
         rx.abort()
         raise IngestError("bad_multipart", "the multipart body ended before the file part did",
-                          "the upload was interrupted; send it again", 400)
+                          "the upload was interrupted; send it again")
     if rx.upload is None:
-        raise IngestError("missing_file", "no file in form field 'field'", "send -F field=@FILE", 422)
+        raise IngestError("missing_file", "no file in form field 'field'", "send -F field=@FILE")
     rx.upload.fields = rx.fields
     return rx.upload
 

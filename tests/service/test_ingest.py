@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import SimpleITK as sitk
 
+from service.api.errors import http_status
 from service.ingest import (Declared, IngestError, default_max_bytes, half_resolution_grid, load_submission,
                             read_field, validate_submission)
 from solver.fields import mm_to_voxel
@@ -237,7 +238,7 @@ def test_wrong_geometry_names_file_and_expected(tmp_path, change, needle):
     g = Grid(**{**GRID.to_dict(), **change})
     p = write_sitk(tmp_path / "moving_to_fixed.nii.gz", FIELD, g)
     e = raises("wrong_grid", load, p)
-    assert e.status == 422 and "moving_to_fixed.nii.gz" in e.message and needle in e.message
+    assert http_status(e) == 422 and "moving_to_fixed.nii.gz" in e.message and needle in e.message
 
 
 def test_wrong_shape_names_expected(tmp_path):
@@ -267,7 +268,7 @@ def test_components_dtype_nonfinite(tmp_path):
 
 def test_unknown_format_is_415(tmp_path):
     (tmp_path / "f.txt").write_text("hello")
-    assert raises("unknown_format", load, tmp_path / "f.txt").status == 415
+    assert http_status(raises("unknown_format", load, tmp_path / "f.txt")) == 415
 
 
 @pytest.mark.parametrize("name,writer", [
@@ -287,7 +288,7 @@ def test_truncated_files(tmp_path, name, writer):
     data = p.read_bytes()
     p.write_bytes(data[: int(len(data) * 0.7)])
     e = raises("corrupt_file", load, p)
-    assert name in e.message and e.status == 422
+    assert name in e.message and http_status(e) == 422
 
 
 def test_garbage_files(tmp_path):
@@ -314,7 +315,7 @@ def test_nifti_bomb_refused_from_header(tmp_path):
     with gzip.open(p, "wb") as f:  # 1e12 voxels declared, only a few zero bytes present
         f.write(_nifti_header((10000, 10000, 10000, 1, 3)) + bytes(1 << 16))
     e = raises("too_large", load, p)
-    assert e.status == 413 and "bomb.nii.gz" in e.message
+    assert http_status(e) == 413 and "bomb.nii.gz" in e.message
 
 
 def test_nifti_lying_header_reads_only_declared_bytes(tmp_path):
@@ -330,7 +331,7 @@ def test_mha_bomb_refused_from_header(tmp_path):
     p = write_sitk(tmp_path / "bomb.mha", FIELD, GRID, True)
     data = p.read_bytes().replace(b"DimSize = 12 10 8", b"DimSize = 4000 4000 4000")
     p.write_bytes(data)
-    assert raises("too_large", load, p).status == 413
+    assert http_status(raises("too_large", load, p)) == 413
 
 
 def test_mha_lying_compressed_size_refused(tmp_path):
@@ -346,7 +347,7 @@ def test_npy_bomb_refused_from_header(tmp_path):
     np.lib.format.write_array_header_1_0(buf, {"descr": "<f4", "fortran_order": False,
                                                "shape": (100000, 1000, 1000, 3)})
     (tmp_path / "bomb.npy").write_bytes(buf.getvalue())
-    assert raises("too_large", load, tmp_path / "bomb.npy").status == 413
+    assert http_status(raises("too_large", load, tmp_path / "bomb.npy")) == 413
 
 
 def test_npz_zip_bomb_refused_from_member_size(tmp_path):
@@ -355,13 +356,13 @@ def test_npz_zip_bomb_refused_from_member_size(tmp_path):
     assert p.stat().st_size < 100_000
     with zipfile.ZipFile(p) as z:
         assert z.infolist()[0].file_size > default_max_bytes(GRID)
-    assert raises("too_large", load, p).status == 413
+    assert http_status(raises("too_large", load, p)) == 413
 
 
 def test_hdf5_bomb_refused_from_shape(tmp_path):
     p = _h5_with(tmp_path, lambda f: f.create_dataset("displacement", shape=(1000, 1000, 1000, 3),
                                                       dtype=np.float32, chunks=(8, 8, 8, 3), compression="gzip"))
-    assert raises("too_large", load, p).status == 413
+    assert http_status(raises("too_large", load, p)) == 413
 
 
 # -- declared conversions ----------------------------------------------------------

@@ -5,6 +5,7 @@ import hashlib
 import psutil
 import pytest
 
+from service.api.errors import http_status
 from service.ingest import IngestError
 from service.storage import UploadTooLarge, commit_upload, receive_upload
 
@@ -62,7 +63,7 @@ def test_running_limit_aborts_and_removes_the_temp_file(tmp_path):
     body, _ = _body(20)
     with pytest.raises(UploadTooLarge) as exc:
         _run(receive_upload(CT, body, tmp_path / "tmp", limit=5 * CHUNK))
-    assert exc.value.status == 413
+    assert http_status(exc.value) == 413
     assert list((tmp_path / "tmp").iterdir()) == []
 
 
@@ -70,7 +71,7 @@ def test_unknown_format_is_refused_before_anything_is_written(tmp_path):
     body, _ = _body(2, filename="f.exe")
     with pytest.raises(IngestError) as exc:
         _run(receive_upload(CT, body, tmp_path / "tmp", limit=5 * CHUNK))
-    assert exc.value.status == 415 and not (tmp_path / "tmp").exists()
+    assert http_status(exc.value) == 415 and not (tmp_path / "tmp").exists()
 
 
 def test_truncated_body_is_a_400(tmp_path):
@@ -80,4 +81,4 @@ def test_truncated_body_is_a_400(tmp_path):
 
     with pytest.raises(IngestError) as exc:
         _run(receive_upload(CT, gen(), tmp_path / "tmp", limit=5 * CHUNK))
-    assert exc.value.status == 400 and list((tmp_path / "tmp").iterdir()) == []
+    assert http_status(exc.value) == 400 and list((tmp_path / "tmp").iterdir()) == []

@@ -51,9 +51,9 @@ class _Form:
 def _parse_form(fields: dict[str, str]) -> _Form:
     method = fields.get("method", "").strip()
     if not method:
-        raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME", 422)
+        raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME")
     if len(method) > 100:
-        raise IngestError("bad_method", "method names are at most 100 characters", "", 422)
+        raise IngestError("bad_method", "method names are at most 100 characters", "")
     declared = Declared(*((fields.get(k) or default).strip().lower()
                           for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
     runtime = None
@@ -64,7 +64,7 @@ def _parse_form(fields: dict[str, str]) -> _Form:
             runtime = math.nan
         if not math.isfinite(runtime) or runtime < 0:
             raise IngestError("bad_runtime", f"runtime_s={fields['runtime_s']!r} is not a non-negative number",
-                              "send the wall time in seconds, e.g. -F runtime_s=12.5", 422)
+                              "send the wall time in seconds, e.g. -F runtime_s=12.5")
     return _Form(method, declared, runtime)
 
 
@@ -140,7 +140,7 @@ async def create_submission(case_id: CaseIdPath, request: Request, team: Current
     declared_len = request.headers.get("content-length")
     if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:
         raise IngestError("too_large", f"upload of {int(declared_len) / 2**20:.1f} MiB exceeds the limit of "
-                          f"{limit / 2**20:.1f} MiB", "send a float32 field on the case grid", 413)
+                          f"{limit / 2**20:.1f} MiB", "send a float32 field on the case grid")
     up = await receive_upload(request.headers.get("content-type", ""), request.stream(),
                               settings.uploads_dir / ".tmp", limit)
     try:
