@@ -15,6 +15,7 @@ from .api.errors import error_body, http_status
 from .api.routes import admin, cases, health, leaderboard, methods, pages, submissions, suites
 from .config import Settings
 from .db import make_engine, make_session_factory
+from .http_limits import RequestLimits
 from .ingest import IngestError
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,11 @@ def _install_error_handlers(app: FastAPI) -> None:
         else:
             body = error_body(ERROR_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(exc.detail))
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception):  # still logged by Starlette; the client gets JSON
+        return JSONResponse(error_body("internal_error", "internal server error; the details are in the service log"),
+                            status_code=500)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
@@ -64,6 +70,9 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     async def lifespan(app: FastAPI):
         from . import queue
         from .embedded import EmbeddedWorker
+        from .storage import clean_tmp
+
+        clean_tmp(settings.uploads_dir)  # temp files of uploads killed mid-way
 
         worker = None
         if settings.embedded and settings.embedded_worker:
@@ -98,6 +107,7 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
 
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
+    app.add_middleware(RequestLimits)  # last added = outermost: before CORS, the fast path and every route
     app.include_router(health.router)
     app.include_router(pages.router)
     for r in (suites.router, cases.router, methods.router, submissions.router, leaderboard.router, admin.router):

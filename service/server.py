@@ -88,5 +88,8 @@ def serve_command(args) -> int:
     prepare(settings, demo=not getattr(args, "no_demo", False))
     app = create_app(settings)
     log.info("serving on http://%s:%s (docs at /docs)", args.host, args.port)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log)
+    from .http_limits import LimitedHttpToolsProtocol  # 431 for oversized request heads, before parsing
+
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log,
+                http=LimitedHttpToolsProtocol)
     return 0

@@ -3,12 +3,24 @@
 Memory stays bounded by one network chunk: nothing holds the request whole. The file is written to
 a temp path under a server-generated name while its sha256 and size are computed; a running byte
 limit aborts with 413. :func:`commit_upload` renames it atomically into place once it is accepted.
+
+Limits on the form itself: at most :data:`MAX_PARTS` parts (repeated names count), each name once,
+part headers of at most :data:`MAX_PART_HEADER_BYTES`, a boundary of at most 70 characters
+(RFC 2046), and a file name of at most 255 characters without control or bidi characters.
+A disk that is full or cannot be written answers 507 / 503 without naming any server path.
+
+Temp files of uploads that were killed mid-way are removed at service start
+(:func:`clean_tmp`); :func:`find_orphans` / :func:`remove_orphans` deal with stored files that
+no submission row points at.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import logging
 import os
+import time
+import unicodedata
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,12 +35,31 @@ log = logging.getLogger(__name__)
 FILE_FIELD = "field"
 MAX_FORM_FIELD_BYTES = 64 * 1024
 MAX_FORM_FIELDS = 32
+MAX_PARTS = 16                 # the form has six fields; every part counts, repeated names too
+MAX_PART_HEADERS = 16
+MAX_PART_HEADER_BYTES = 8 * 1024
+MAX_BOUNDARY = 70              # RFC 2046
+MAX_CONTENT_TYPE = 1024
+MAX_FILENAME = 255
+TMP_DIR = ".tmp"
+_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
 
 class UploadTooLarge(IngestError):
     def __init__(self, limit: int):
         super().__init__("too_large", f"upload exceeds the limit of {limit / 2**20:.1f} MiB",
                          "send a float32 field on the case grid; gzip-compressed NIfTI is smaller")
+
+
+def storage_error(exc: OSError) -> IngestError:
+    """``storage_full`` (507) or ``storage_unavailable`` (503) for an OS error while storing; no path."""
+    if exc.errno in _FULL:
+        log.error("upload storage is full: %s", exc)
+        return IngestError("storage_full", "the server has no space left to store uploads",
+                           "try again later; the organisers have been told (it is in the service log)")
+    log.error("upload storage cannot be written: %s", exc)
+    return IngestError("storage_unavailable", "the server cannot store uploads right now",
+                       "try again later; the organisers have been told (it is in the service log)")
 
 
 @dataclass
@@ -47,6 +78,21 @@ class ReceivedUpload:
             pass
 
 
+def check_filename(raw: bytes) -> str:
+    """The client's file name (base name only), refused when not UTF-8, too long or with control/bidi characters."""
+    try:
+        name = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise IngestError("bad_filename", "the file name is not UTF-8", "name the file e.g. field.nii.gz") from None
+    if len(name) > MAX_FILENAME:
+        raise IngestError("bad_filename", f"the file name has {len(name)} characters, at most {MAX_FILENAME}",
+                          "name the file e.g. field.nii.gz")
+    if any(unicodedata.category(c) in ("Cc", "Cf") for c in name):
+        raise IngestError("bad_filename", "the file name contains control or formatting characters",
+                          "name the file e.g. field.nii.gz")
+    return Path(name.replace("\\", "/")).name or "upload"
+
+
 class _Receiver:
     """python-multipart callbacks: small form fields into a dict, the file part into a temp file."""
 
@@ -61,7 +107,8 @@ class _Receiver:
         self._hdr_field = bytearray()
         self._hdr_value = bytearray()
         self._headers: dict[bytes, bytes] = {}
-        self.error: IngestError | None = None
+        self._parts = 0
+        self._head_bytes = 0
 
     def callbacks(self) -> dict:
         return {"on_part_begin": self.on_part_begin, "on_part_data": self.on_part_data,
@@ -70,15 +117,29 @@ class _Receiver:
                 "on_headers_finished": self.on_headers_finished}
 
     def on_part_begin(self) -> None:
-        self._headers = {}
+        self._parts += 1
+        if self._parts > MAX_PARTS:
+            raise IngestError("too_many_parts", f"the form has more than {MAX_PARTS} parts",
+                              "send one file (field) and the fields method, convention, frame, units, runtime_s")
+        self._headers, self._head_bytes = {}, 0
+
+    def _grow_head(self, n: int) -> None:
+        self._head_bytes += n
+        if self._head_bytes > MAX_PART_HEADER_BYTES:
+            raise IngestError("bad_multipart", f"the headers of a form part exceed {MAX_PART_HEADER_BYTES} bytes",
+                              "let curl or httpx build the form")
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self._grow_head(end - start)
         self._hdr_field += data[start:end]
 
     def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self._grow_head(end - start)
         self._hdr_value += data[start:end]
 
     def on_header_end(self) -> None:
+        if len(self._headers) >= MAX_PART_HEADERS:
+            raise IngestError("bad_multipart", "a form part has too many headers", "let curl or httpx build the form")
         self._headers[bytes(self._hdr_field).lower()] = bytes(self._hdr_value)
         self._hdr_field.clear()
         self._hdr_value.clear()
@@ -88,21 +149,29 @@ class _Receiver:
         name = opts.get(b"name", b"").decode("utf-8", "replace")
         self._name = name
         if b"filename" in opts and name == FILE_FIELD:
-            if self.upload is not None:
-                raise IngestError("duplicate_field", "more than one file in the form", "send exactly one field=@FILE")
-            filename = Path(opts[b"filename"].decode("utf-8", "replace")).name or "upload"
-            fmt = detect_format(filename)  # 415 before a byte is stored
-            self.tmp_dir.mkdir(parents=True, exist_ok=True)
-            path = self.tmp_dir / f"tmp-{uuid.uuid4().hex}{suffix_of(filename)}"
-            self._fh = open(path, "wb")
-            self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="")
+            self._open_file(check_filename(opts[b"filename"]))
         elif b"filename" in opts:
-            raise IngestError("unexpected_file", f"file in form field {name!r}; the field file goes in 'field'",
+            raise IngestError("unexpected_file", f"file in form field {name[:100]!r}; the field file goes in 'field'",
                               "send the displacement field as -F field=@FILE")
         else:
+            if name in self.fields or name == FILE_FIELD:
+                raise IngestError("duplicate_field", f"form field {name[:100]!r} appears more than once",
+                                  "send each form field once")
             if len(self.fields) >= MAX_FORM_FIELDS:
                 raise IngestError("too_many_fields", "too many form fields", "")
             self._buf = bytearray()
+
+    def _open_file(self, filename: str) -> None:
+        if self.upload is not None:
+            raise IngestError("duplicate_field", "more than one file in the form", "send exactly one field=@FILE")
+        fmt = detect_format(filename)  # 415 before a byte is stored
+        path = self.tmp_dir / f"tmp-{uuid.uuid4().hex}{suffix_of(filename)}"
+        try:
+            self.tmp_dir.mkdir(parents=True, exist_ok=True)
+            self._fh = open(path, "xb")
+        except OSError as exc:
+            raise storage_error(exc) from None
+        self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="")
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self._fh is not None:
@@ -111,16 +180,22 @@ class _Receiver:
             if self.upload.size > self.limit:
                 raise UploadTooLarge(self.limit)
             self._hash.update(chunk)
-            self._fh.write(chunk)
+            try:
+                self._fh.write(chunk)
+            except OSError as exc:
+                raise storage_error(exc) from None
         elif self._buf is not None:
             self._buf += data[start:end]
             if len(self._buf) > MAX_FORM_FIELD_BYTES:
-                raise IngestError("field_too_large", f"form field {self._name!r} is too large", "")
+                raise IngestError("field_too_large", f"form field {self._name[:100]!r} is too large", "")
 
     def on_part_end(self) -> None:
         if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+            fh, self._fh = self._fh, None
+            try:
+                fh.close()
+            except OSError as exc:
+                raise storage_error(exc) from None
             self.upload.sha256 = self._hash.hexdigest()
         elif self._buf is not None:
             self.fields[self._name] = self._buf.decode("utf-8", "replace")
@@ -128,22 +203,36 @@ class _Receiver:
 
     def abort(self) -> None:
         if self._fh is not None:
-            self._fh.close()
+            try:
+                self._fh.close()
+            except OSError:
+                pass
             self._fh = None
         if self.upload is not None:
             self.upload.discard()
 
 
-async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir: Path, limit: int) -> ReceivedUpload:
-    """Stream a multipart/form-data body into a temp file. Raises IngestError (4xx) on bad input."""
+def _boundary(content_type: str) -> bytes:
+    if len(content_type) > MAX_CONTENT_TYPE:
+        raise IngestError("bad_content_type", f"the Content-Type header has {len(content_type)} characters, "
+                          f"at most {MAX_CONTENT_TYPE}", "let curl or httpx build the form")
     ctype, opts = parse_options_header(content_type or "")
     boundary = opts.get(b"boundary")
     if ctype != b"multipart/form-data" or not boundary:
         raise IngestError("not_multipart", "the request body must be multipart/form-data",
                           "curl -F field=@FILE -F method=NAME ...")
+    if len(boundary) > MAX_BOUNDARY:
+        raise IngestError("bad_content_type", f"the multipart boundary has {len(boundary)} characters, at most "
+                          f"{MAX_BOUNDARY} (RFC 2046)", "let curl or httpx build the form")
+    return boundary
+
+
+async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir: Path, limit: int) -> ReceivedUpload:
+    """Stream a multipart/form-data body into a temp file. Raises IngestError (4xx/5xx storage) on bad input."""
+    boundary = _boundary(content_type)
     rx = _Receiver(tmp_dir, limit)
-    parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES)
     try:
+        parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES)
         async for chunk in body:
             if chunk:
                 parser.write(chunk)
@@ -155,7 +244,8 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
         rx.abort()
         if "max_size" in str(exc) or "exceed" in str(exc).lower():
             raise UploadTooLarge(limit) from exc
-        raise IngestError("bad_multipart", f"malformed multipart body: {exc}", "let curl or httpx build the form") from exc
+        raise IngestError("bad_multipart", f"malformed multipart body: {str(exc)[:200]}",
+                          "let curl or httpx build the form") from exc
     if rx._fh is not None:  # body ended inside the file part
         rx.abort()
         raise IngestError("bad_multipart", "the multipart body ended before the file part did",
@@ -170,7 +260,91 @@ def commit_upload(upload: ReceivedUpload, data_dir: Path, case_pk: int) -> Path:
     """Atomic rename into ``uploads/<case pk>/<uuid><suffix>``; returns the path relative to data_dir."""
     rel = Path("uploads") / str(case_pk) / f"{uuid.uuid4().hex}{suffix_of(upload.filename)}"
     dst = data_dir / rel
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    os.replace(upload.path, dst)
+    try:
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(upload.path, dst)
+    except OSError as exc:
+        raise storage_error(exc) from None
     upload.path = dst
     return rel
+
+
+# -- leftovers -------------------------------------------------------------------
+
+TMP_GRACE_S = 60.0
+
+
+def clean_tmp(uploads_dir: Path, older_than_s: float = TMP_GRACE_S) -> int:
+    """Remove temp files of interrupted uploads under ``uploads_dir/.tmp``; returns how many.
+
+    Run at service start. Only files not written for ``older_than_s`` go: another API process
+    sharing the data dir may be receiving an upload right now (its file's mtime moves with every
+    chunk); a file left by a killed upload is older than that by the time anyone restarts."""
+    tmp = Path(uploads_dir) / TMP_DIR
+    if not tmp.is_dir():
+        return 0
+    now, n = time.time(), 0
+    for p in tmp.iterdir():
+        try:
+            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s:
+                p.unlink()
+                n += 1
+        except OSError as exc:
+            log.warning("could not remove a leftover upload temp file: %s", exc)
+    if n:
+        log.info("removed %d leftover upload temp file(s)", n)
+    return n
+
+
+@dataclass
+class Orphans:
+    """Files under uploads/ that no submission row points at, and temp files of interrupted uploads."""
+    stored: list[Path]
+    tmp: list[Path]
+    nbytes: int = 0  # their total size when found
+
+
+def find_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
+    """Orphans older than ``min_age_s`` (younger files may belong to an upload being committed right now).
+
+    Paths are absolute; the database is read through ``settings.database_url``."""
+    from sqlalchemy import select
+
+    from .db import make_engine, make_session_factory
+    from .models import Submission
+
+    root = Path(settings.data_dir)
+    engine = make_engine(settings.database_url)
+    try:
+        with make_session_factory(engine)() as s:
+            known = {os.path.normpath(p) for p in s.scalars(select(Submission.file_path))}
+    finally:
+        engine.dispose()
+    now, stored, tmp = time.time(), [], []
+    uploads = Path(settings.uploads_dir)
+    if uploads.is_dir():
+        for p in uploads.rglob("*"):
+            if not p.is_file() or now - p.stat().st_mtime < min_age_s:
+                continue
+            if p.parent.name == TMP_DIR and p.parent.parent == uploads:
+                tmp.append(p)
+            elif os.path.normpath(p.relative_to(root).as_posix()) not in known:
+                stored.append(p)
+    size = 0
+    for p in stored + tmp:
+        try:
+            size += p.stat().st_size
+        except FileNotFoundError:
+            pass
+    return Orphans(sorted(stored), sorted(tmp), size)
+
+
+def remove_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
+    """Delete what :func:`find_orphans` reports; returns what was removed."""
+    found = find_orphans(settings, min_age_s)
+    for p in found.stored + found.tmp:
+        try:
+            p.unlink()
+        except FileNotFoundError:
+            pass
+    return found

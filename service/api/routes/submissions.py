@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import math
+import unicodedata
 from dataclasses import dataclass
 
 from fastapi import APIRouter, Request
@@ -54,6 +55,9 @@ def _parse_form(fields: dict[str, str]) -> _Form:
         raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME")
     if len(method) > 100:
         raise IngestError("bad_method", "method names are at most 100 characters", "")
+    if any(unicodedata.category(c) in ("Cc", "Cf") for c in method):  # NUL, CR/LF, bidi overrides
+        raise IngestError("bad_method", "the method name contains control or formatting characters",
+                          "use letters, digits and . _ + -")
     declared = Declared(*((fields.get(k) or default).strip().lower()
                           for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
     runtime = None
