@@ -12,9 +12,11 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.deps import ApiError
+from .api.errors import error_body, http_status
 from .api.routes import admin, case_pages, cases, health, leaderboard, methods, pages, submissions, suites
 from .config import Settings
 from .db import make_engine, make_session_factory
+from .http_limits import RequestLimits
 from .ingest import IngestError
 
 log = logging.getLogger(__name__)
@@ -25,14 +27,10 @@ ERROR_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "
                422: "invalid_request", 429: "rate_limited"}
 
 
-def error_body(code: str, message: str, hint: str = "") -> dict:
-    return {"error": {"code": code, "message": message, "hint": hint}}
-
-
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(IngestError)
     async def _ingest(_: Request, exc: IngestError):
-        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=exc.status)
+        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=http_status(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
@@ -41,6 +39,11 @@ def _install_error_handlers(app: FastAPI) -> None:
         else:
             body = error_body(ERROR_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(exc.detail))
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception):  # still logged by Starlette; the client gets JSON
+        return JSONResponse(error_body("internal_error", "internal server error; the details are in the service log"),
+                            status_code=500)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
@@ -68,6 +71,9 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     async def lifespan(app: FastAPI):
         from . import queue
         from .embedded import EmbeddedWorker
+        from .storage import clean_tmp
+
+        clean_tmp(settings.uploads_dir)  # temp files of uploads killed mid-way
 
         worker = None
         if settings.embedded and settings.embedded_worker:
@@ -106,7 +112,8 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
 
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
-    app.add_middleware(RequestIdMiddleware)  # outermost: every log line of a request carries its id
+    app.add_middleware(RequestIdMiddleware)  # every log line of a request carries its id
+    app.add_middleware(RequestLimits)  # last added = outermost: before CORS, the fast path and every route
     app.include_router(health.router)
     app.include_router(pages.router)
     app.include_router(case_pages.router)

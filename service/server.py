@@ -65,9 +65,10 @@ def serve_command(args) -> int:
     prepare(settings, demo=not getattr(args, "no_demo", False))
     app = create_app(settings)
     log.info("serving on http://%s:%s (docs at /docs)", args.host, args.port)
+    from .http_limits import LimitedHttpToolsProtocol  # 431 for oversized request heads, before parsing
     from .observability import json_logs_enabled
 
     # JSON logs: uvicorn's loggers propagate to the root handler instead of using their own format
     uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log,
-                **({"log_config": None} if json_logs_enabled() else {}))
+                http=LimitedHttpToolsProtocol, **({"log_config": None} if json_logs_enabled() else {}))
     return 0
