@@ -16,8 +16,9 @@ from importlib.metadata import PackageNotFoundError, entry_points, version
 
 GROUP = "physreg.commands"
 # Libraries that log a line per request or per plug-in at INFO; shown with -v only.
-QUIET_LOGGERS = ("httpx", "httpcore", "alembic", "urllib3", "matplotlib", "PIL", "h5py", "asyncio", "celery",
-                 "kombu", "amqp", "multipart", "python_multipart")
+# (Celery's own INFO lines, e.g. "ready.", stay: operators and tests wait for them.)
+QUIET_LOGGERS = ("httpx", "httpcore", "alembic", "urllib3", "matplotlib", "PIL", "h5py", "asyncio", "multipart",
+                 "python_multipart")
 log = logging.getLogger(__name__)
 
 
