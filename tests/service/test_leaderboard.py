@@ -301,8 +301,11 @@ def test_fast_path_answers_exactly_as_the_route(api, suite, db):
         routed = api.client.get("/api/v1/leaderboard", params=params)
         assert routed.status_code == 200 and cache.key_for_query(qs) is not None
         fast = api.client.get("/api/v1/leaderboard", params=params)
-        assert (fast.status_code, fast.content, dict(fast.headers)) == \
-            (routed.status_code, routed.content, dict(routed.headers))
+        def same(r):  # every response carries its own request id
+            return r.status_code, r.content, {k: v for k, v in r.headers.items() if k != "x-request-id"}
+
+        assert same(fast) == same(routed)
+        assert fast.headers["x-request-id"] != routed.headers["x-request-id"]
     for _ in range(2):
         assert api.client.get("/api/v1/leaderboard", params={"suite": "nope"}).status_code == 404
     assert cache.key_for_query(b"suite=nope") is None

@@ -35,7 +35,9 @@ def readyz(factory: SessionFactoryDep, settings: SettingsDep):
 
 
 @router.get("/metrics", summary="Prometheus metrics: submissions by status, queue depth, cases, scoring latency",
-            response_class=Response)
+            response_class=Response, responses={200: {"content": {"text/plain": {"example": (
+                '# TYPE physreg_submissions gauge\nphysreg_submissions{status="queued"} 2.0\n'
+                'physreg_queue_depth 3.0\nphysreg_scoring_seconds_count 2.0\n')}}}})
 def metrics(request: Request):
     from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
