@@ -12,7 +12,9 @@ import numpy as np
 from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
-from .models import Case, Method, Score, Submission, Suite, Team, utcnow
+from . import names
+from .ingest import IngestError
+from .models import Case, LatestScore, Method, Score, Submission, Suite, Team, utcnow
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +27,13 @@ def hash_secret(secret: str) -> str:
 
 
 def create_team(session: Session, name: str) -> tuple[Team, str]:
-    """Create a team; the returned token is shown once and only its hash is stored."""
+    """Create a team; the returned token is shown once and only its hash is stored.
+
+    Raises IngestError 422 for an invalid name (service.names) and 409 if the team exists.
+    """
+    names.check_team_name(name)
+    if session.scalar(select(Team.id).where(Team.name == name)) is not None:
+        raise IngestError("team_exists", f"team {name!r} exists", "pick another name", 409)
     key_id, secret = secrets.token_hex(8), secrets.token_urlsafe(32)
     team = Team(name=name, key_id=key_id, token_hash=hash_secret(secret))
     session.add(team)
@@ -46,10 +54,16 @@ def authenticate(session: Session, token: str) -> Team | None:
 
 # -- methods -------------------------------------------------------------------
 def get_method(session: Session, team: Team, name: str) -> Method | None:
+    """The team's method of that name; None for a name no method can have (never queried: a NUL
+    byte in a query fails on PostgreSQL)."""
+    if names.method_name_problem(name):
+        return None
     return session.scalar(select(Method).where(Method.team_id == team.id, Method.name == name))
 
 
 def create_method(session: Session, team: Team, name: str, **fields) -> Method:
+    """A new method; IngestError 422 ``bad_method_name`` for a name service.names refuses."""
+    names.check_method_name(name)
     m = Method(team_id=team.id, name=name, **fields)
     session.add(m)
     session.flush()
@@ -67,6 +81,23 @@ def get_case(session: Session, case_id: str) -> Case | None:
 
 def get_suite(session: Session, name: str) -> Suite | None:
     return session.scalar(select(Suite).where(Suite.name == name))
+
+
+def set_release(session: Session, suite: Suite, released: bool) -> Suite:
+    """Release (or hide) a hidden suite's per-case scores: a generation change every cache keys on.
+
+    The caller commits. Every process's cached responses about the suite are refused from then on,
+    whatever their age, because each serve compares the generation stored with them to this one.
+    """
+    suite.released = released
+    suite.generation = (suite.generation or 0) + 1
+    session.flush()
+    return suite
+
+
+def suite_generation(session: Session, name: str) -> int | None:
+    """The suite's visibility generation (None: no such suite). One indexed read per served response."""
+    return session.scalar(select(Suite.generation).where(Suite.name == name))
 
 
 def largest_case_voxels(session: Session) -> int | None:
@@ -115,8 +146,9 @@ def register_bundle(session: Session, path: str | Path) -> Case:
         case.path = str(path)
         for k, v in meta.items():
             setattr(case, k, v)
-    if meta["visibility"] == "hidden":
+    if meta["visibility"] == "hidden" and suite.visibility != "hidden":
         suite.visibility = "hidden"
+        suite.generation = (suite.generation or 0) + 1  # cached public views of it are now wrong
     session.flush()
     return case
 
@@ -132,6 +164,29 @@ def bundle_paths(root: str | Path) -> list[Path]:
 def find_duplicate(session: Session, method_id: int, case_pk: int, sha256: str) -> Submission | None:
     return session.scalar(select(Submission).where(
         Submission.method_id == method_id, Submission.case_id == case_pk, Submission.sha256 == sha256))
+
+
+def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: str) -> None:
+    """On a hidden, unreleased suite each method gets one scored submission per case.
+
+    Call it in the transaction that inserts the submission, before the insert: it locks the
+    method's row (PostgreSQL row lock; on SQLite the write lock), so two concurrent uploads of one
+    method to one case cannot both pass. A failed submission (refused field) does not use the slot.
+    Raises IngestError 409 ``hidden_resubmission``. README "Hidden-suite policy" says why.
+    """
+    suite = session.get(Suite, case.suite_id)
+    if suite.per_case_scores_visible:
+        return
+    session.execute(update(Method).where(Method.id == method.id).values(name=Method.name)
+                    .execution_options(synchronize_session=False))
+    taken = session.scalar(select(Submission.sha256).where(
+        Submission.method_id == method.id, Submission.case_id == case.id, Submission.status != "failed").limit(1))
+    if taken is not None and taken != sha256:
+        raise IngestError("hidden_resubmission",
+                          f"method {method.name!r} already has a submission for hidden case {case.case_id}",
+                          "a hidden suite scores one submission per method and case: upload a new version "
+                          "under a new method name (it starts over on every case and counts against the "
+                          "daily limits)", 409)
 
 
 def submissions_today(session: Session, method_id: int, suite_id: int, now: datetime | None = None) -> int:
@@ -186,18 +241,30 @@ def requeue_stale(session: Session, max_attempts: int) -> list[int]:
     return list(session.scalars(select(Submission.id).where(Submission.status == "queued").order_by(Submission.id)))
 
 
+STAT_NAMES = ("mean", "std", "median", "p95", "max")
+
+
 def write_scores(session: Session, submission_id: int, scores: dict) -> int:
-    """Replace the Score rows of a submission with ``{region: {metric: {stat: value}}}``."""
+    """Replace the Score rows of a submission with ``{region: {metric: {stat: value}}}``.
+
+    Also keeps ``latest_scores``: if this is its method's latest scored submission for the case
+    (highest id), its rows replace that (method, case)'s rows there. The method's row is locked
+    first, so concurrent scorers of one method serialise here. Returns the number of Score rows.
+    """
+    sub = session.get(Submission, submission_id)
+    session.execute(select(Method.id).where(Method.id == sub.method_id).with_for_update())
     session.execute(delete(Score).where(Score.submission_id == submission_id))
-    n = 0
-    for region, metrics in scores.items():
-        for metric, stats in metrics.items():
-            if metric == "n_voxels":
-                continue
-            session.add(Score(submission_id=submission_id, region=region, metric=metric,
-                          **{k: _finite(stats.get(k)) for k in ("mean", "std", "median", "p95", "max")}))
-            n += 1
-    return n
+    rows = [dict(region=region, metric=metric, **{k: _finite(stats.get(k)) for k in STAT_NAMES})
+            for region, metrics in scores.items() for metric, stats in metrics.items() if metric != "n_voxels"]
+    session.add_all(Score(submission_id=submission_id, **r) for r in rows)
+    where = (LatestScore.method_id == sub.method_id, LatestScore.case_id == sub.case_id)
+    current = session.scalar(select(func.max(LatestScore.submission_id)).where(*where))
+    if current is None or current <= submission_id:
+        session.execute(delete(LatestScore).where(*where))
+        session.add_all(LatestScore(method_id=sub.method_id, case_id=sub.case_id, submission_id=submission_id, **r)
+                        for r in rows)
+    session.flush()
+    return len(rows)
 
 
 def _finite(v):

@@ -1,95 +1,33 @@
-"""Leaderboard: per-method aggregates across a suite's cases of one per-case score value."""
+"""Leaderboard: per-method aggregates across a suite's cases of one per-case score value.
+
+It reads ``latest_scores`` (the latest scored submission per method and case, kept by
+crud.write_scores), so a render costs O(methods x cases) of the view. Hidden, unreleased suites
+go through service.ladder (README "Hidden-suite policy").
+"""
 from __future__ import annotations
 
 import csv
 import io
-import threading
-import time
-from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from .models import Case, Method, Score, Submission, Suite, Team
+from . import ladder
+from .board_cache import BoardCache
+from .models import Case, LatestScore, Method, Submission, Suite, Team
+from .names import csv_cell
 
 STATS = ("mean", "std", "median", "p95", "max")
 PERFECT = "perfect (truth inverse)"
+CONTEXT_METRICS = ("truth_disp",)  # statistics of the truth itself: never aggregated for a hidden suite
 CSV_COLUMNS = ("rank", "kind", "team", "method", "mean", "std", "display", "cases_scored", "cases_missing",
-               "mean_runtime_s")
+               "mean_runtime_s", "truth_uncertainty_mm")
+UNCERTAINTY_NOTE = ("differences smaller than the truth uncertainty ({u:.3g} mm, the mean over these cases of "
+                    "each case's truth_uncertainty_mm) are not significant")
 
-
-class BoardCache:
-    """Rendered leaderboard responses.
-
-    An entry is dropped as soon as this process changes any score (the generation counter). Past
-    ``ttl_s`` it is stale: still served, while one request refreshes it in the background, so other
-    processes' scores (Celery workers, the admin CLI) show up within about ``ttl_s``.
-    """
-
-    def __init__(self, ttl_s: float, max_entries: int = 256):
-        self.ttl_s, self.max_entries = ttl_s, max_entries
-        self._items: dict = {}
-        self._aliases: dict[bytes, object] = {}  # raw query string -> the key its validation gave
-        self._locks: dict = {}
-        self._refreshing: set = set()
-        self._lock = threading.Lock()
-
-    def lookup(self, key) -> tuple[object | None, bool]:
-        """(value or None, whether it needs a refresh)."""
-        from .scoring import scores_generation
-
-        if self.ttl_s <= 0:
-            return None, True
-        with self._lock:
-            hit = self._items.get(key)
-        if hit is None:
-            return None, True
-        t, gen, value = hit
-        if gen != scores_generation():
-            return None, True
-        return value, time.monotonic() - t > self.ttl_s
-
-    def get(self, key):
-        """A fresh value or None."""
-        value, stale = self.lookup(key)
-        return None if stale else value
-
-    def remember_query(self, query_string: bytes, key) -> None:
-        """Record that this raw query string validated to ``key`` (a pure function of the string)."""
-        if len(self._aliases) >= 4 * self.max_entries:
-            self._aliases.clear()
-        self._aliases[query_string] = key
-
-    def key_for_query(self, query_string: bytes):
-        """The key an earlier request with this exact query string validated to, or None."""
-        return self._aliases.get(query_string)
-
-    def lock(self, key) -> threading.Lock:
-        """One lock per key: concurrent misses compute once (no thundering herd)."""
-        with self._lock:
-            return self._locks.setdefault(key, threading.Lock())
-
-    def begin_refresh(self, key) -> bool:
-        with self._lock:
-            if key in self._refreshing:
-                return False
-            self._refreshing.add(key)
-            return True
-
-    def end_refresh(self, key) -> None:
-        with self._lock:
-            self._refreshing.discard(key)
-
-    def put(self, key, generation: int, value) -> None:
-        if self.ttl_s <= 0:
-            return
-        with self._lock:
-            if len(self._items) >= self.max_entries:
-                self._items.clear()
-                self._locks = {k: v for k, v in self._locks.items() if v.locked()}
-            self._items[key] = (time.monotonic(), generation, value)
+__all__ = ["BoardCache", "LeaderboardError", "Query", "build", "to_csv", "parse_metric", "fmt", "PERFECT"]
 
 
 class LeaderboardError(ValueError):
@@ -142,86 +80,129 @@ def suite_case_count(session: Session, suite_id: int) -> int:
     return session.scalar(select(func.count(Case.id)).where(Case.suite_id == suite_id)) or 0
 
 
-def build(session: Session, q: Query) -> dict:
-    from solver.scoring import METRICS
-
-    metric, stat = parse_metric(q.metric, q.stat)
-    if stat not in STATS:
-        raise LeaderboardError("unknown_stat", f"unknown stat {stat!r}", "one of: " + ", ".join(STATS))
+def _suite_and_cases(session: Session, q: Query, metric: str) -> tuple[Suite, list[Case]]:
     suite = session.scalar(select(Suite).where(Suite.name == q.suite))
     if suite is None:
         raise LeaderboardError("unknown_suite", f"no suite named {q.suite!r}", "GET /api/v1/suites lists them")
-    if q.per_case and not suite.per_case_scores_visible:
+    hidden = not suite.per_case_scores_visible
+    if hidden and q.per_case:
         raise LeaderboardError("hidden_suite", f"suite {suite.name} is hidden: only aggregates are shown",
                                "per-case scores appear once the organisers release the suite")
+    if hidden and metric in CONTEXT_METRICS:
+        raise LeaderboardError("hidden_suite", f"{metric} is a statistic of the hidden truth of suite {suite.name}",
+                               "it is shown for public or released suites only")
     cq = select(Case).where(Case.suite_id == suite.id)
     if q.split:
         cq = cq.where(Case.split == q.split)
     if q.load_kind:
         cq = cq.where(Case.load_kind == q.load_kind)
     cases = list(session.scalars(cq.order_by(Case.case_id)))
-    case_ids = {c.id: c.case_id for c in cases}
-    withhold = not suite.per_case_scores_visible
-    if withhold and (q.split or q.load_kind) and len(cases) < suite_case_count(session, suite.id):
+    if hidden and (q.split or q.load_kind) and len(cases) < suite_case_count(session, suite.id):
         # a filter that leaves one or two cases would turn the aggregate into per-case scores
         raise LeaderboardError("hidden_suite", f"suite {suite.name} is hidden: filters by split or load kind "
                                "are not available until it is released", "ask for the whole suite's aggregate")
+    return suite, cases
 
-    rows = [] if not case_ids else session.execute(
-        select(Submission.method_id, Submission.case_id, Submission.id, Submission.runtime_s,
-               getattr(Score, stat), Method.name, Team.name)
-        .join(Score, Score.submission_id == Submission.id)
-        .join(Method, Method.id == Submission.method_id).join(Team, Team.id == Method.team_id)
-        .where(Submission.status == "scored", Submission.case_id.in_(case_ids),
-               Score.region == q.region, Score.metric == metric)
-        .order_by(Submission.id)).all()
-    latest: dict[tuple[int, int], tuple] = {}
-    names: dict[int, tuple[str, str]] = {}
-    for mid, cpk, sid, runtime, value, mname, tname in rows:
-        latest[(mid, cpk)] = (value, runtime)  # ordered by id: the latest submission per method and case wins
-        names[mid] = (tname, mname)
 
-    better = METRICS[metric].better
-    out_rows = []
-    for mid, (tname, mname) in names.items():
-        per_case = {case_ids[cpk]: v for (m, cpk), (v, _) in latest.items() if m == mid}
-        vals = [v for v in per_case.values() if v is not None]
-        runtimes = [r for (m, _), (_, r) in latest.items() if m == mid and r is not None]
-        mean, std = _agg(vals)
-        display = fmt(mean, std)
-        if withhold and len(cases) <= 2:
-            std = None  # mean and std of two values give both values
-            display = fmt(mean, None)
-        if withhold and len(vals) < len(cases):
-            # On a hidden suite an aggregate over a subset of cases would reveal per-case scores
-            # (one scored case: the aggregate IS its score). Only complete coverage is shown.
-            mean = std = None
-            display = "incomplete"
-        out_rows.append(dict(rank=None, kind="method", team=tname, method=mname, mean=mean, std=std,
-                             display=display, cases_scored=len(vals), cases_missing=len(cases) - len(vals),
-                             mean_runtime_s=float(np.mean(runtimes)) if runtimes else None,
-                             cases=dict(sorted(per_case.items())) if q.per_case else None))
+def _method_scores(session: Session, cases: list[Case], region: str, metric: str, stat: str) -> dict[int, dict]:
+    """{method id: {team, method, values {case pk: value}, runtimes, done_at}} from latest_scores."""
+    if not cases:
+        return {}
+    rows = session.execute(
+        select(LatestScore.method_id, LatestScore.case_id, getattr(LatestScore, stat), Submission.runtime_s,
+               Submission.finished_at, Method.name, Team.name)
+        .join(Submission, Submission.id == LatestScore.submission_id)
+        .join(Method, Method.id == LatestScore.method_id).join(Team, Team.id == Method.team_id)
+        .where(LatestScore.case_id.in_([c.id for c in cases]), LatestScore.region == region,
+               LatestScore.metric == metric)).all()
+    out: dict[int, dict] = {}
+    for mid, cpk, value, runtime, finished, mname, tname in rows:
+        m = out.setdefault(mid, dict(team=tname, method=mname, values={}, runtimes=[], done_at=None))
+        m["values"][cpk] = value
+        if runtime is not None:
+            m["runtimes"].append(runtime)
+        if finished is not None and (m["done_at"] is None or finished > m["done_at"]):
+            m["done_at"] = finished
+    return out
 
-    # Complete methods first, then by the metric's better direction; equal keys share a rank.
+
+def _method_row(mid: int, m: dict, cases: list[Case], hidden: bool, per_case: bool) -> dict:
+    case_ids = {c.id: c.case_id for c in cases}
+    per = {case_ids[cpk]: v for cpk, v in m["values"].items()}
+    vals = [v for v in per.values() if v is not None]
+    mean, std = _agg(vals)
+    display = fmt(mean, std)
+    if hidden and len(vals) < len(cases):
+        # an aggregate over a subset of hidden cases would reveal per-case scores
+        mean = std = None
+        display = "incomplete"
+    return dict(rank=None, kind="method", team=m["team"], method=m["method"], mean=mean, std=std,
+                display=display, cases_scored=len(vals), cases_missing=len(cases) - len(vals),
+                mean_runtime_s=float(np.mean(m["runtimes"])) if m["runtimes"] else None,
+                cases=dict(sorted(per.items())) if per_case else None, method_id=mid,
+                done_at=str(m["done_at"] or ""))
+
+
+def _rank(rows: list[dict], better: str) -> None:
+    """Complete methods first, then by the metric's better direction; equal keys share a rank.
+    Rows without a value are listed, unranked."""
     def key(r):
         m = r["mean"]
-        return (r["cases_missing"], m is None, (m if better == "lower" else -m) if m is not None else 0.0)
+        return (m is None, r["cases_missing"], (m if better == "lower" else -m) if m is not None else 0.0)
 
-    out_rows.sort(key=lambda r: (key(r), r["team"], r["method"]))
+    rows.sort(key=lambda r: (key(r), r["team"], r["method"]))
     prev, rank = None, 0
-    for i, r in enumerate(out_rows, 1):
+    for i, r in enumerate(rows, 1):
         if key(r) != prev:
             rank, prev = i, key(r)
-        r["rank"] = rank
-
-    perfect = _perfect_row(cases, q.region, metric, stat, q.per_case)
-    return dict(suite=suite.name, region=q.region, metric=metric, stat=stat, unit=METRICS[metric].unit,
-                better=better, split=q.split, load_kind=q.load_kind, n_cases=len(cases),
-                per_case_visible=suite.per_case_scores_visible, rows=([perfect] if perfect else []) + out_rows)
+        r["rank"] = rank if r["mean"] is not None else None
 
 
-def _perfect_row(cases: list[Case], region: str, metric: str, stat: str, per_case: bool) -> dict | None:
-    """The truth's own inverse, from each case's recorded truth_self_score (eps_abs mean/p95/max only)."""
+def build(session: Session, q: Query) -> dict:
+    """The board of one view (region, metric, stat, filters) as a dict matching schemas.Leaderboard."""
+    from solver.scoring import METRICS
+
+    metric, stat = parse_metric(q.metric, q.stat)
+    if stat not in STATS:
+        raise LeaderboardError("unknown_stat", f"unknown stat {stat!r}", "one of: " + ", ".join(STATS))
+    suite, cases = _suite_and_cases(session, q, metric)
+    hidden = not suite.per_case_scores_visible
+    better, unit = METRICS[metric].better, METRICS[metric].unit
+    step = ladder.step_for(unit) if hidden else None
+    rows = [_method_row(mid, m, cases, hidden, q.per_case)
+            for mid, m in _method_scores(session, cases, q.region, metric, stat).items()]
+    if hidden:
+        ladder.release(rows, better, step)
+    _rank(rows, better)
+    for r in rows:
+        r.pop("method_id"), r.pop("done_at")
+    perfect = _perfect_row(cases, q.region, metric, stat, q.per_case, step)
+    uncertainty = _uncertainty(cases, q.region, unit, step)
+    for r in ([perfect] if perfect else []) + rows:
+        r["truth_uncertainty_mm"] = uncertainty
+    return dict(suite=suite.name, region=q.region, metric=metric, stat=stat, unit=unit, better=better,
+                split=q.split, load_kind=q.load_kind, n_cases=len(cases), per_case_visible=not hidden,
+                ladder_step=step, truth_uncertainty_mm=uncertainty,
+                uncertainty_note=UNCERTAINTY_NOTE.format(u=uncertainty) if uncertainty is not None else None,
+                rows=([perfect] if perfect else []) + rows)
+
+
+def _uncertainty(cases: list[Case], region: str, unit: str, step: float | None) -> float | None:
+    """Mean over the cases of ``stats.truth_uncertainty_mm[region]`` for a metric in mm; None unless
+    every case records it. On a hidden suite it is rounded up to the ladder step."""
+    if unit != "mm" or not cases:
+        return None
+    vals = [((c.stats or {}).get("truth_uncertainty_mm") or {}).get(region) for c in cases]
+    if any(not isinstance(v, (int, float)) or not np.isfinite(v) for v in vals):
+        return None
+    u = float(np.mean(vals))
+    return u if step is None else float(ladder.round_to(np.ceil(u / step) * step, step))
+
+
+def _perfect_row(cases: list[Case], region: str, metric: str, stat: str, per_case: bool,
+                 step: float | None) -> dict | None:
+    """The truth's own inverse, from each case's recorded truth_self_score (eps_abs mean/p95/max only).
+    On a hidden suite: the whole suite's mean only, rounded to the ladder step."""
     if metric != "eps_abs" or stat not in ("mean", "p95", "max") or not cases:
         return None
     per = {c.case_id: (c.truth_self_score.get(region) or {}).get(stat) for c in cases}
@@ -229,16 +210,21 @@ def _perfect_row(cases: list[Case], region: str, metric: str, stat: str, per_cas
     if not vals:
         return None
     mean, std = _agg(vals)
-    return dict(rank=None, kind="perfect", team=None, method=PERFECT, mean=mean, std=std, display=fmt(mean, std),
+    display = fmt(mean, std)
+    if step is not None:
+        mean, std = ladder.round_to(mean, step), None
+        display = ladder.shown(mean, step)
+    return dict(rank=None, kind="perfect", team=None, method=PERFECT, mean=mean, std=std, display=display,
                 cases_scored=len(vals), cases_missing=len(cases) - len(vals), mean_runtime_s=None,
                 cases=per if per_case else None)
 
 
 def to_csv(board: dict) -> str:
+    """The board as CSV; text cells that a spreadsheet would run as a formula are neutralised."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(("suite", "region", "metric", "stat", "unit") + CSV_COLUMNS)
     for r in board["rows"]:
-        w.writerow([board["suite"], board["region"], board["metric"], board["stat"], board["unit"]]
-                   + ["" if r[c] is None else r[c] for c in CSV_COLUMNS])
+        w.writerow([csv_cell(v) for v in [board["suite"], board["region"], board["metric"], board["stat"],
+                                          board["unit"]] + ["" if r.get(c) is None else r[c] for c in CSV_COLUMNS]])
     return buf.getvalue()

@@ -50,6 +50,9 @@ class Suite(Base):
     description: Mapped[str] = mapped_column(Text, default="")
     visibility: Mapped[str] = mapped_column(String(16), default="public")  # hidden if any case is hidden
     released: Mapped[bool] = mapped_column(Boolean, default=False)  # per-case scores of a hidden suite shown
+    # Bumped on every release, hide or visibility change (crud.set_release, register_bundle): every
+    # cached response about this suite records it and is refused once it differs.
+    generation: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     cases: Mapped[list["Case"]] = relationship(back_populates="suite")
 
@@ -127,3 +130,23 @@ class Score(Base):
     p95: Mapped[float | None] = mapped_column(Float, nullable=True)
     max: Mapped[float | None] = mapped_column(Float, nullable=True)
     submission: Mapped[Submission] = relationship(back_populates="scores")
+
+
+class LatestScore(Base):
+    """The scores of the latest scored submission per method and case (crud.write_scores keeps it).
+
+    The leaderboard reads this table only, so one render costs O(methods x cases) of the view,
+    not O(all score rows ever written).
+    """
+    __tablename__ = "latest_scores"
+    __table_args__ = (Index("ix_latest_scores_view", "region", "metric", "case_id"),)
+    method_id: Mapped[int] = mapped_column(ForeignKey("methods.id", ondelete="CASCADE"), primary_key=True)
+    case_id: Mapped[int] = mapped_column(ForeignKey("cases.id", ondelete="CASCADE"), primary_key=True)
+    region: Mapped[str] = mapped_column(String(64), primary_key=True)
+    metric: Mapped[str] = mapped_column(String(64), primary_key=True)
+    submission_id: Mapped[int] = mapped_column(ForeignKey("submissions.id", ondelete="CASCADE"), index=True)
+    mean: Mapped[float | None] = mapped_column(Float, nullable=True)
+    std: Mapped[float | None] = mapped_column(Float, nullable=True)
+    median: Mapped[float | None] = mapped_column(Float, nullable=True)
+    p95: Mapped[float | None] = mapped_column(Float, nullable=True)
+    max: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -6,6 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .names import METHOD_PATTERN
+
 GRID_EXAMPLE = {"size": [160, 160, 96], "spacing": [1.0, 1.0, 1.5], "origin": [-80.0, -80.0, 0.0],
                 "direction": [1, 0, 0, 0, 1, 0, 0, 0, 1]}
 SELF_EXAMPLE = {"domain": {"mean": 0.004, "p95": 0.012, "max": 0.08},
@@ -40,7 +42,8 @@ class MethodCreate(BaseModel):
     model_config = _examples({"name": "my-demons", "description": "SimpleITK diffeomorphic demons",
                               "url": "https://example.org/my-demons", "version": "1.2",
                               "parameters": {"iterations": 200, "sigma": 1.5}})
-    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
+    name: str = Field(min_length=1, max_length=100, pattern=METHOD_PATTERN,
+                      description="ASCII letters, digits and . _ + -, starting with a letter or digit")
     description: str = Field("", max_length=10_000)
     url: str = Field("", max_length=500)
     version: str = Field("", max_length=100)
@@ -78,7 +81,7 @@ class CaseSummary(BaseModel):
     split: str
     load_kind: str
     load_scale: float | None
-    magnitude_mm: float | None
+    magnitude_mm: float | None = Field(None, description="max |u| in mm; not shown for hidden cases")
     url: str
 
 
@@ -166,6 +169,7 @@ class LeaderboardRow(BaseModel):
     mean_runtime_s: float | None
     cases: dict[str, float | None] | None = Field(None, description="per-case values (public or released suites, "
                                                   "with per_case=true)")
+    truth_uncertainty_mm: float | None = Field(None, description="the board's truth uncertainty, repeated per row")
 
 
 class Leaderboard(BaseModel):
@@ -188,6 +192,11 @@ class Leaderboard(BaseModel):
     load_kind: str | None
     n_cases: int
     per_case_visible: bool
+    ladder_step: float | None = Field(None, description="hidden suites: values are rounded to this step and a "
+                                      "team's method is shown only if it beats the team's best by more than it")
+    truth_uncertainty_mm: float | None = Field(None, description="mean over the cases of their truth_uncertainty_mm "
+                                               "for this region (mm metrics only; absent if a case lacks it)")
+    uncertainty_note: str | None = None
     rows: list[LeaderboardRow]
 
 

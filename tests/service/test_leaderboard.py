@@ -32,6 +32,14 @@ def _board(api, **params):
     return r.json()
 
 
+def _settled_board(api, **params):
+    """The board once the cache has caught up with this process's latest scores (no debounce wait:
+    the first read serves the stale entry and refreshes it, the second reads the refreshed one)."""
+    api.client.app.state.board_cache.debounce_s = 0.0
+    api.client.get("/api/v1/leaderboard", params={"suite": "s", **params})
+    return _board(api, **params)
+
+
 def test_ranks_aggregates_and_exports(api, suite):
     c1, c2 = suite
     for p, cid in ((c1, "c1"), (c2, "c2")):
@@ -145,7 +153,7 @@ def test_hidden_suite_filters_cannot_isolate_cases(api, data_dir):
         assert r.status_code == 403 and r.json()["error"]["code"] == "hidden_suite", params
     whole = api.client.get("/api/v1/leaderboard", params={"suite": "hid3"}).json()
     row = whole["rows"][-1]
-    assert row["cases_scored"] == 3 and row["mean"] == pytest.approx(0.25 * 3 ** 0.5, rel=1e-3)
+    assert row["cases_scored"] == 3 and row["mean"] == pytest.approx(0.25 * 3 ** 0.5, abs=0.005)  # ladder step
     # a filter that keeps every case is the whole suite and stays allowed
     assert api.client.get("/api/v1/leaderboard", params={"suite": "hid3", "split": "test"}).status_code == 200
 
@@ -219,7 +227,9 @@ def test_no_route_serves_truth_of_a_hidden_case(api, hidden):
 
 def test_html_pages_escape_and_match_the_json(api, suite):
     c1, _ = suite
-    api.upload("c1", truth_inverse(c1), method="<b>x</b>")
+    r = api.upload("c1", truth_inverse(c1), method="<b>x</b>")
+    assert r.status_code == 422 and r.json()["error"]["code"] == "bad_method_name"
+    api.upload("c1", truth_inverse(c1), method="m", token=new_team(api.factory, "<b>x</b>"))  # team names are freer
     _score_all(api)
     assert "/leaderboard/s" in api.client.get("/").text
     page = api.client.get("/leaderboard/s")
@@ -235,13 +245,21 @@ def test_cors_is_off_by_default(api):
     assert "access-control-allow-origin" not in r.headers
 
 
-def test_cached_leaderboard_is_dropped_when_scores_change(api, suite):
+def test_new_scores_refresh_the_cache_debounced(api, suite):
+    """A new score makes entries stale, not missing: an entry younger than debounce_s is still served,
+    then one request serves it stale and refreshes it, and the next sees the new score."""
+    import time
+
     c1, _ = suite
+    cache = api.client.app.state.board_cache
     assert api.settings.leaderboard_cache_s > 0
-    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]
-    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # served from the cache
+    cache.debounce_s = 1.0
     api.upload("c1", truth_inverse(c1), method="m")
+    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # queued, not scored yet
     _score_all(api)
+    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # within debounce_s: the old board
+    time.sleep(1.05)
+    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # stale, refreshed after the response
     assert [r["method"] for r in _board(api)["rows"]] == [PERFECT, "m"]
 
 
@@ -255,7 +273,7 @@ def test_hidden_suite_withholds_aggregates_over_a_subset_of_cases(api, data_dir)
     assert (row["mean"], row["display"], row["cases_scored"], row["cases_missing"]) == (None, "incomplete", 1, 1)
     api.upload("h2", truth_inverse(paths[1]), method="m")
     _score_all(api)
-    row = api.client.get("/api/v1/leaderboard", params={"suite": "hid2"}).json()["rows"][1]
+    row = _settled_board(api, suite="hid2")["rows"][1]
     assert row["mean"] is not None and row["cases_missing"] == 0 and row["rank"] == 1
 
 
@@ -266,7 +284,7 @@ def test_stale_entry_is_served_then_refreshed(api, suite):
 
     from sqlalchemy import update
 
-    from service.models import Score
+    from service.models import LatestScore
 
     c1, _ = suite
     api.client.app.state.board_cache.ttl_s = 0.2
@@ -274,7 +292,8 @@ def test_stale_entry_is_served_then_refreshed(api, suite):
     _score_all(api)
     before = _board(api)["rows"][1]["mean"]
     with api.factory() as s:  # bypasses the generation counter, as a Celery worker's write would
-        s.execute(update(Score).where(Score.metric == "eps_abs", Score.region == "domain").values(mean=7.0))
+        s.execute(update(LatestScore).where(LatestScore.metric == "eps_abs", LatestScore.region == "domain")
+                  .values(mean=7.0))
         s.commit()
     assert _board(api)["rows"][1]["mean"] == before  # fresh cache entry
     time.sleep(0.3)

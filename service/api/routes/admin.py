@@ -7,7 +7,6 @@ from fastapi import APIRouter, Path
 
 from ... import crud
 from ...db import writing
-from ...scoring import bump_generation
 from ...schemas import ErrorResponse, SuitePublic, SuiteRelease, TeamCreated
 from ..deps import AdminDep, ApiError, SessionDep, SuitePath
 from .suites import suite_public
@@ -16,17 +15,12 @@ router = APIRouter(prefix="/admin", tags=["admin"], responses={401: {"model": Er
                                                                404: {"model": ErrorResponse}})
 
 
-@router.post("/teams/{name}", response_model=TeamCreated, status_code=201, summary="Create a team; token shown once")
+@router.post("/teams/{name}", response_model=TeamCreated, status_code=201, summary="Create a team; token shown once",
+             responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
 def create_team(name: Annotated[str, Path(min_length=1, max_length=100, examples=["mylab"])], _: AdminDep,
                 session: SessionDep):
-    from sqlalchemy import select
-
-    from ...models import Team
-
     writing(session)
-    if session.scalar(select(Team).where(Team.name == name)) is not None:
-        raise ApiError(409, "team_exists", f"team {name!r} exists", "")
-    team, token = crud.create_team(session, name)
+    team, token = crud.create_team(session, name)  # validates the name (service.names); 409 if it exists
     session.commit()
     return TeamCreated(team=team.name, token=token)
 
@@ -37,7 +31,6 @@ def release_suite(suite: SuitePath, body: SuiteRelease, _: AdminDep, session: Se
     s = crud.get_suite(session, suite)
     if s is None:
         raise ApiError(404, "unknown_suite", f"no suite named {suite!r}", "")
-    s.released = body.released
+    crud.set_release(session, s, body.released)  # a generation change: every process's caches refuse old entries
     session.commit()
-    bump_generation()  # cached leaderboards of this process change visibility
     return SuitePublic(**suite_public(s))

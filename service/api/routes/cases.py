@@ -14,9 +14,14 @@ router = APIRouter(prefix="/cases", tags=["cases"])
 NOT_FOUND = {404: {"model": ErrorResponse}}
 
 
+def truth_public(c: Case) -> bool:
+    """Whether statistics of the case's truth (max |u|, the self-score) may be shown: public cases of
+    public suites only. Releasing a hidden suite releases scores, not its truth."""
+    return c.visibility == "public" and c.suite.visibility == "public"
+
+
 def case_public(c: Case) -> CasePublic:
-    # max |u| and the self-score are statistics of the truth: not shown for hidden cases
-    public = c.visibility == "public" and c.suite.visibility == "public"
+    public = truth_public(c)
     return CasePublic(case_id=c.case_id, suite=c.suite.name, grid=c.grid, organs=c.organs, load_kind=c.load_kind,
                       load_scale=c.load_scale, magnitude_mm=c.magnitude_mm if public else None, split=c.split,
                       visibility=c.visibility, truth_self_score=c.truth_self_score if public else None,

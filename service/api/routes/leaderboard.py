@@ -26,9 +26,18 @@ def board_response(body: bytes, fmt: str, suite: str, background: BackgroundTask
     return Response(body, media_type="application/json", background=background)
 
 
+def suite_generation(factory, suite: str) -> int | None:
+    """The suite's visibility generation, read from the database (every serve does this)."""
+    from ... import crud
+
+    with factory() as session:
+        return crud.suite_generation(session, suite)
+
+
 class FastPath:
     """ASGI middleware: a GET whose exact query string an earlier request validated, and whose board
-    is in the cache and fresh, gets the cached bytes before routing, dependencies and query
+    is in the cache, fresh and rendered under the suite's current visibility generation (one small
+    database read, in the thread pool), gets the cached bytes before routing, dependencies and query
     validation run. Anything else (first sight of a query string, a miss, a stale entry, an error)
     goes through the route below, which is the one place that validates, renders and refreshes.
     """
@@ -38,9 +47,13 @@ class FastPath:
 
     async def __call__(self, scope, receive, send):
         if scope["type"] == "http" and scope["method"] == "GET" and scope["path"] == self.path:
-            cache: lb.BoardCache = scope["app"].state.board_cache
+            state = scope["app"].state
+            cache: lb.BoardCache = state.board_cache
             key = cache.key_for_query(scope["query_string"])
-            body = None if key is None else cache.get(key)
+            body = None
+            if key is not None:
+                gen = await run_in_threadpool(suite_generation, state.session_factory, key[0].suite)
+                body = cache.get(key, gen)
             if body is not None:
                 q, fmt = key
                 await board_response(body, fmt, q.suite)(scope, receive, send)
@@ -50,32 +63,36 @@ class FastPath:
 
 def _render_once(cache: lb.BoardCache, key, factory, q: lb.Query, fmt: str) -> bytes:
     with cache.lock(key):
-        body = cache.get(key)  # another request may have rendered it while this one waited
+        body = cache.get(key, suite_generation(factory, q.suite))  # another request may have rendered it
         if body is None:
-            body, generation = _render(factory, q, fmt)
-            cache.put(key, generation, body)
+            body, score_gen, suite_gen = _render(factory, q, fmt)
+            cache.put(key, score_gen, suite_gen, body)
         return body
 
 
 def _refresh(cache: lb.BoardCache, key, factory, q: lb.Query, fmt: str) -> None:
     try:
-        body, generation = _render(factory, q, fmt)
-        cache.put(key, generation, body)
-    except Exception:  # noqa: BLE001 - the stale entry stays; the next request tries again
+        body, score_gen, suite_gen = _render(factory, q, fmt)
+        cache.put(key, score_gen, suite_gen, body)
+    except Exception:  # noqa: BLE001 - the stale entry stays until the generation or max_stale_s drops it
         log.exception("leaderboard refresh failed")
     finally:
         cache.end_refresh(key)
 
 
-def _render(factory, q: lb.Query, fmt: str) -> tuple[bytes, int]:
+def _render(factory, q: lb.Query, fmt: str) -> tuple[bytes, int, int | None]:
+    """(body, score generation, suite generation), both generations read *before* the board's query:
+    a release or hide racing with the render then only makes the entry unusable sooner."""
+    from ... import crud
     from ...scoring import scores_generation
 
-    generation = scores_generation()  # read before the query: a racing score write only makes it stale sooner
+    score_gen = scores_generation()
     with factory() as session:
+        suite_gen = crud.suite_generation(session, q.suite)
         board = lb.build(session, q)
     if fmt == "csv":
-        return lb.to_csv(board).encode(), generation
-    return Leaderboard(**board).model_dump_json().encode(), generation
+        return lb.to_csv(board).encode(), score_gen, suite_gen
+    return Leaderboard(**board).model_dump_json().encode(), score_gen, suite_gen
 
 
 @router.get("", response_model=Leaderboard, summary="Per-method aggregates over a suite's cases (JSON or CSV)",
@@ -97,7 +114,7 @@ async def get_leaderboard(request: Request, factory: SessionFactoryDep,
                  per_case=per_case)
     cache: lb.BoardCache = request.app.state.board_cache
     key = (q, format)
-    body, stale = cache.lookup(key)
+    body, stale = cache.lookup(key, await run_in_threadpool(suite_generation, factory, suite))
     background = None
     if body is not None and stale and cache.begin_refresh(key):
         background = BackgroundTask(_refresh, cache, key, factory, q, format)  # serve stale, refresh after

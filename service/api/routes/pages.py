@@ -58,7 +58,12 @@ def leaderboard_page(suite: str, session: SessionDep, region: str = "domain", me
     params = {k: v for k, v in dict(suite=suite, region=region, metric=metric, stat=stat, split=split,
                                     load_kind=load_kind).items() if v}
     csv_url = "/api/v1/leaderboard?" + urlencode({**params, "format": "csv"})
-    note = "" if b["per_case_visible"] else "<p>Hidden suite: aggregates only.</p>"
+    note = "" if b["per_case_visible"] else (
+        f"<p>Hidden suite: aggregates over all cases only, rounded to {b['ladder_step']:g}; a team's later "
+        f"method is shown only if it beats the team's best by more than that.</p>")
+    if b["truth_uncertainty_mm"] is not None:
+        note += f"<p class='uncertainty'>Truth uncertainty {b['truth_uncertainty_mm']:.3g} mm: " \
+                f"{escape(b['uncertainty_note'])}.</p>"
     return _page(f"{suite} leaderboard",
                  f"<h1>{escape(suite)}</h1><p>region <b>{escape(region)}</b>, {b['n_cases']} case(s), "
                  f"{escape(b['better'])} is better. <a href='{escape(csv_url)}'>CSV</a></p>{note}"

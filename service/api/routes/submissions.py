@@ -105,6 +105,7 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         except IntegrityError:  # a concurrent first upload created the same method
             s.rollback()
             method = crud.get_method(s, team, form.method)
+        crud.reserve_hidden_slot(s, method, case, up.sha256)  # README "Hidden-suite policy"
         rel = commit_upload(up, settings.data_dir, case.id)
         sub = Submission(method_id=method.id, case_id=case.id, file_path=str(rel), filename=up.filename,
                          size_bytes=up.size, sha256=up.sha256, format=up.format, convention=form.declared.convention,

@@ -8,6 +8,7 @@ from ... import crud
 from ...models import Suite
 from ...schemas import CaseSummary, ErrorResponse, SuiteDetail, SuitePublic
 from ..deps import ApiError, SessionDep, SuitePath
+from .cases import truth_public
 
 router = APIRouter(prefix="/suites", tags=["suites"])
 
@@ -31,6 +32,6 @@ def get_suite(suite: SuitePath, session: SessionDep):
     if s is None:
         raise ApiError(404, "unknown_suite", f"no suite named {suite!r}", "GET /api/v1/suites lists them")
     cases = [CaseSummary(case_id=c.case_id, split=c.split, load_kind=c.load_kind, load_scale=c.load_scale,
-                         magnitude_mm=c.magnitude_mm, url=f"/api/v1/cases/{c.case_id}")
+                         magnitude_mm=c.magnitude_mm if truth_public(c) else None, url=f"/api/v1/cases/{c.case_id}")
              for c in sorted(s.cases, key=lambda c: c.case_id)]
     return SuiteDetail(**suite_public(s), cases=cases)
