@@ -55,5 +55,6 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f("ix_latest_scores_submission_id"))
         batch_op.drop_index("ix_latest_scores_view")
     op.drop_table("latest_scores")
-    with op.batch_alter_table("suites", schema=None) as batch_op:
-        batch_op.drop_column("generation")
+    # Not batch mode: on SQLite it would copy and DROP the suites table, and with foreign keys on
+    # that DROP cascades to every case, submission and score. SQLite >= 3.35 drops a column in place.
+    op.execute("ALTER TABLE suites DROP COLUMN generation")
