@@ -35,7 +35,18 @@ class Settings(BaseSettings):
     embedded_worker: bool = Field(True, description="run the embedded scorer inside the API when no broker is set")
     embedded_mode: Literal["process", "thread"] = Field("process", description="score in a child process "
                                                         "(API keeps its GIL) or in a thread of the API")
-    sweep_interval_s: float = Field(30.0, gt=0, description="how often the embedded worker looks for stale leases")
+    sweep_interval_s: float = Field(10.0, gt=0, description="how often workers look for stale leases, dead "
+                                    "scorers and queued submissions whose publish was lost")
+    heartbeat_interval_s: float = Field(5.0, gt=0, description="a scorer refreshes its submission's heartbeat "
+                                        "this often")
+    heartbeat_timeout_s: float = Field(20.0, gt=0, description="an attempt whose scorer has not beaten for this "
+                                       "long is retaken (one whose local process is gone: at once)")
+    republish_after_s: float = Field(10.0, gt=0, description="broker mode: a sweep republishes a submission "
+                                     "queued for longer than this (a publish lost while the broker was down)")
+    max_queued: int = Field(500, ge=0, description="uploads get 429 while this many submissions are queued or "
+                            "scoring; 0: no limit")
+    tmp_grace_s: float = Field(60.0, ge=0, description="at start, partial uploads in uploads/.tmp untouched for "
+                               "this long are removed (a live upload elsewhere keeps writing to its file)")
     leaderboard_cache_s: float = Field(2.0, ge=0, description="leaderboard responses are cached this long "
                                        "(dropped at once when this process scores; other workers: at most this stale)")
     access_log: bool = Field(True, description="uvicorn's access log, one line per request (off: the cached "

@@ -12,6 +12,7 @@ import numpy as np
 from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
+from .heartbeat import scorer_id
 from .models import Case, Method, Score, Submission, Suite, Team, utcnow
 
 log = logging.getLogger(__name__)
@@ -161,7 +162,8 @@ def claim(session: Session, submission_id: int, lease_s: float, max_attempts: in
                or_(Submission.status == "queued",
                    (Submission.status == "scoring") & (Submission.lease_expires_at < now)))
         .values(status="scoring", attempts=Submission.attempts + 1, started_at=now,
-                lease_expires_at=now + timedelta(seconds=lease_s), error=None)
+                lease_expires_at=now + timedelta(seconds=lease_s), error=None,
+                scorer=scorer_id(), heartbeat_at=now)
         .execution_options(synchronize_session=False))
     session.commit()
     return res.rowcount == 1

@@ -4,15 +4,24 @@ A dispatcher thread pulls submission ids. With ``embedded_mode="process"`` (the 
 is scored in a long-lived child process, so scoring never holds the API's GIL and a crash of the
 scorer (e.g. out of memory) does not take the API down; ``"thread"`` scores in the thread itself.
 
-On start it requeues submissions whose scoring lease expired and picks up everything still
-queued, so nothing is lost across a restart. While running it sweeps for expired leases now and then.
+Nothing is lost across a crash or restart: on start, and every ``PHYSREG_SWEEP_INTERVAL_S`` (even
+while busy), it retakes attempts whose scorer is gone (:mod:`service.heartbeat`: a local process
+that no longer exists at once, a silent one after ``PHYSREG_HEARTBEAT_TIMEOUT_S``) or whose lease
+expired, and picks up everything queued. A child killed mid-score is retaken as soon as the
+dispatcher notices. The child dies with its parent (``PR_SET_PDEATHSIG`` on Linux, and a
+parent-pid watchdog everywhere), so a killed API leaves no scorer and no multiprocessing resource
+tracker behind (the tracker exits when the last process holding its pipe does).
 """
 from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import queue
+import signal
+import sys
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -21,24 +30,56 @@ from sqlalchemy.orm import Session, sessionmaker
 from . import crud
 from .config import Settings
 from .db import writing
+from .heartbeat import Heartbeat, expire_dead
 from .scoring import TruthCache, bump_generation, process_submission
 
 log = logging.getLogger(__name__)
+
+PR_SET_PDEATHSIG = 1
+WATCHDOG_S = 1.0
 
 # -- the child process -------------------------------------------------------------
 _child: dict = {}
 
 
-def _child_init(settings_values: dict) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Exit when the parent dies: the kernel's parent-death signal on Linux, plus a watchdog thread
+    (covers other systems, and a parent that died before the signal was armed)."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError) as exc:
+            log.warning("prctl(PR_SET_PDEATHSIG) unavailable (%s); the watchdog alone guards the parent", exc)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(WATCHDOG_S)
+        os._exit(1)
+
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    threading.Thread(target=watch, name="physreg-parent-watchdog", daemon=True).start()
+
+
+def _child_init(settings_values: dict, parent_pid: int) -> None:
     from .db import make_engine, make_session_factory
 
+    _die_with_parent(parent_pid)
     settings = Settings(**settings_values)
     _child.update(settings=settings, factory=make_session_factory(make_engine(settings.database_url)),
                   cache=TruthCache(settings.truth_cache_size))
 
 
+def score_with_heartbeat(submission_id: int, factory, settings: Settings, cache: TruthCache | None = None) -> None:
+    """:func:`process_submission` while a heartbeat thread keeps the attempt alive."""
+    with Heartbeat(factory, submission_id, settings.heartbeat_interval_s):
+        process_submission(submission_id, factory, settings, cache=cache)
+
+
 def _child_score(submission_id: int) -> None:
-    process_submission(submission_id, _child["factory"], _child["settings"], cache=_child["cache"])
+    score_with_heartbeat(submission_id, _child["factory"], _child["settings"], _child["cache"])
 
 
 # -- the dispatcher ------------------------------------------------------------------
@@ -51,6 +92,8 @@ class EmbeddedWorker:
         self._pending: set[int] = set()
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._sweep_now = False
+        self._next_sweep = 0.0
         self._thread = threading.Thread(target=self._run, name="physreg-embedded-worker", daemon=True)
 
     def submit(self, submission_id: int) -> None:
@@ -61,16 +104,23 @@ class EmbeddedWorker:
         self._q.put(submission_id)
 
     def sweep(self) -> None:
+        """Retake dead scorers' and expired attempts, then hand every queued submission to the dispatcher."""
+        with writing(self.session_factory()) as s:
+            expire_dead(s, self.settings.heartbeat_timeout_s)
         with writing(self.session_factory()) as s:
             ids = crud.requeue_stale(s, self.settings.max_attempts)
         for sid in ids:
             self.submit(sid)
 
-    def start(self) -> None:
+    def _safe_sweep(self) -> None:
+        self._next_sweep = time.monotonic() + self.settings.sweep_interval_s
         try:
             self.sweep()
-        except Exception:  # noqa: BLE001 - the API must come up even if the sweep fails once
-            log.exception("initial sweep for queued submissions failed")
+        except Exception:  # noqa: BLE001 - the API must come up even if a sweep fails (DB down): retried
+            log.exception("sweep for queued submissions failed")
+
+    def start(self) -> None:
+        self._safe_sweep()
         self._thread.start()
         log.info("embedded scoring worker started (%s mode)", self.settings.embedded_mode)
 
@@ -78,42 +128,53 @@ class EmbeddedWorker:
         self._stop.set()
         self._q.put(None)
         self._thread.join(timeout)
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        # Created (and its child spawned) by the dispatcher thread, which outlives it: the child's
+        # parent-death signal fires when this thread's process dies, not before.
+        return ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_child_init,
+                                   initargs=(self.settings.model_dump(mode="json"), os.getpid()))
 
     def _score(self, sid: int) -> None:
         if self.settings.embedded_mode == "thread":
-            process_submission(sid, self.session_factory, self.settings, cache=self.cache)
+            score_with_heartbeat(sid, self.session_factory, self.settings, self.cache)
             return
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_child_init,
-                                             initargs=(self.settings.model_dump(mode="json"),))
+            self._pool = self._new_pool()
         try:
             self._pool.submit(_child_score, sid).result()
         except BrokenProcessPool:
-            log.error("the scoring process died on submission %s; it is retried after its lease", sid)
+            log.error("the scoring process died on submission %s; it is retaken now", sid)
+            self._pool.shutdown(wait=True, cancel_futures=True)  # reaps the dead child
             self._pool = None
+            self._sweep_now = True
         finally:
             bump_generation()  # the child changed scores: drop this process's cached leaderboards
 
+    def _next(self) -> int | None:
+        """The next id, or None after a sweep tick."""
+        if self._sweep_now or time.monotonic() >= self._next_sweep:
+            self._sweep_now = False
+            self._safe_sweep()
+        try:
+            return self._q.get(timeout=max(0.01, self._next_sweep - time.monotonic()))
+        except queue.Empty:
+            return None
+
     def _run(self) -> None:
-        while not self._stop.is_set():
-            try:
-                sid = self._q.get(timeout=self.settings.sweep_interval_s)
-            except queue.Empty:
+        try:
+            while not self._stop.is_set():
+                sid = self._next()
+                if sid is None:
+                    continue
                 try:
-                    self.sweep()
-                except Exception:  # noqa: BLE001
-                    log.exception("sweep failed")
-                continue
-            if sid is None:
-                break
-            try:
-                self._score(sid)
-            except Exception:  # noqa: BLE001 - e.g. DB down: the lease expires and a sweep requeues it
-                log.exception("submission %s: scoring raised; it will be retried after its lease", sid)
-            finally:
-                with self._lock:
-                    self._pending.discard(sid)
+                    self._score(sid)
+                except Exception:  # noqa: BLE001 - e.g. DB down: the lease expires and a sweep requeues it
+                    log.exception("submission %s: scoring raised; it will be retried", sid)
+                finally:
+                    with self._lock:
+                        self._pending.discard(sid)
+        finally:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool = None

@@ -108,6 +108,9 @@ class Submission(Base):
     started_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
     lease_expires_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    # liveness of the claimed attempt (service.heartbeat): who scores it ("host:pid:start") and its last beat
+    scorer: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
     method: Mapped[Method] = relationship()
     case: Mapped[Case] = relationship()
     scores: Mapped[list["Score"]] = relationship(back_populates="submission", cascade="all, delete-orphan",

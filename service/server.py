@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from pathlib import Path
 
 from . import crud
 from .config import Settings
@@ -66,9 +67,30 @@ def build_demo(settings: Settings) -> None:
         raise SystemExit(f"building the demo suite failed (exit {rc})")
 
 
+def clean_tmp(settings: Settings, now: float | None = None) -> list[Path]:
+    """Remove partial uploads left in ``uploads/.tmp`` by a killed server: files not modified for
+    ``tmp_grace_s`` (a live upload of another process sharing the data dir keeps writing to its file).
+    Returns the removed paths."""
+    tmp = settings.uploads_dir / ".tmp"
+    now = time.time() if now is None else now
+    removed = []
+    for p in sorted(tmp.iterdir()) if tmp.is_dir() else []:
+        try:
+            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= settings.tmp_grace_s:
+                size = p.stat().st_size
+                p.unlink()
+                removed.append(p)
+                log.info("removed partial upload %s (%d bytes)", p.name, size)
+        except FileNotFoundError:
+            continue
+    return removed
+
+
 def prepare(settings: Settings, demo: bool = True) -> list[str]:
-    """The prestart order: wait for the DB, ``alembic upgrade head``, then seed the cases."""
+    """The prestart order: wait for the DB, ``alembic upgrade head``, then seed the cases; partial
+    uploads of an earlier process are removed first."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    clean_tmp(settings)
     wait_for_database(settings.database_url)
     migrate(settings.database_url)
     cases = register_cases(settings)

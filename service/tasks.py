@@ -16,7 +16,10 @@ Delivery guarantees:
   retry can claim it. Every other error is recorded on the submission by
   ``process_submission`` (status failed, reason kept).
 - Workers sweep the DB at start and periodically (:mod:`service.worker`): submissions left
-  in ``scoring`` past their lease are requeued, so nothing is lost even if Redis is wiped.
+  in ``scoring`` past their lease, or whose scorer is gone or stopped beating
+  (:mod:`service.heartbeat`), are requeued, and rows queued longer than
+  ``PHYSREG_REPUBLISH_AFTER_S`` are published again, so nothing is lost even if Redis is wiped
+  or was down when the upload was accepted.
 """
 from __future__ import annotations
 
@@ -49,6 +52,8 @@ class CelerySettings(BaseSettings):
     retry_backoff_s: float = Field(2.0, gt=0, description="first retry delay; doubles each time")
     retry_backoff_max_s: float = Field(120.0, gt=0, description="cap of the retry delay")
     restore_interval_s: float = Field(10.0, gt=0, description="how often a worker restores unacked messages")
+    connect_timeout_s: float = Field(1.0, gt=0, description="broker connect timeout: a publish to a broker "
+                                     "that is down fails this fast (the row stays queued for the sweep)")
 
 
 def _transient_errors() -> tuple[type[BaseException], ...]:
@@ -74,7 +79,9 @@ def configure(app: Celery, settings, cs: CelerySettings) -> Celery:
         broker_url=settings.broker_url,
         broker_connection_retry_on_startup=True,
         broker_transport_options={"visibility_timeout": vt, "global_keyprefix": cs.key_prefix,
-                                  "unacked_restore_interval": cs.restore_interval_s},
+                                  "unacked_restore_interval": cs.restore_interval_s,
+                                  "socket_connect_timeout": cs.connect_timeout_s},
+        broker_connection_timeout=cs.connect_timeout_s,
         task_default_queue=cs.queue,
         task_acks_late=True,
         task_reject_on_worker_lost=True,
@@ -112,7 +119,7 @@ def runtime() -> Runtime:
     global _broker_conf
     settings, cs = Settings(), CelerySettings()
     conf = (settings.broker_url, cs.key_prefix, cs.queue, cs.visibility_timeout_s, cs.restore_interval_s,
-            float(settings.lease_s), cs.concurrency)
+            float(settings.lease_s), cs.concurrency, cs.connect_timeout_s)
     if conf != _broker_conf:
         configure(app, settings, cs)
         if _broker_conf is not None:
@@ -161,12 +168,14 @@ def expire_lease(session_factory, submission_id: int) -> None:
 
 @app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
 def score_submission(self, submission_id: int) -> None:
+    from service.heartbeat import Heartbeat
     from service.scoring import process_submission
 
     rt = runtime()
     settings, cs, factory = rt.settings, rt.celery, rt.session_factory
     try:
-        process_submission(int(submission_id), factory, settings)
+        with Heartbeat(factory, int(submission_id), settings.heartbeat_interval_s):
+            process_submission(int(submission_id), factory, settings)
     except _transient_errors() as exc:
         if self.request.retries >= cs.max_retries:
             log.error("submission %s: transient error persisted after %d retries: %s", submission_id,
@@ -182,13 +191,14 @@ def score_submission(self, submission_id: int) -> None:
 def enqueue_celery(submission_id: int) -> bool:
     """Publish one scoring task (call after the submission's row is committed).
 
-    Returns False if the broker cannot be reached: the row stays ``queued`` and the next
-    worker start picks it up, so the upload is not lost."""
+    Returns False if the broker cannot be reached (after one immediate retry, each attempt bounded
+    by the connect timeout): the row stays ``queued`` and a worker's sweep republishes it, so the
+    upload is not lost."""
     cs = runtime().celery
     try:
         score_submission.apply_async(args=[int(submission_id)], queue=cs.queue, retry=True,
-                                     retry_policy={"max_retries": 3, "interval_start": 0.0,
-                                                   "interval_step": 0.5, "interval_max": 2.0})
+                                     retry_policy={"max_retries": 1, "interval_start": 0.0,
+                                                   "interval_step": 0.2, "interval_max": 0.2})
     except _transient_errors() as exc:
         log.error("could not enqueue submission %s (%s); it stays queued until a worker sweeps", submission_id, exc)
         return False

@@ -6,10 +6,11 @@
 - Without a broker: the embedded polling worker of ``physreg serve``, run on its own
   against the database (see :func:`run_embedded`).
 
-The sweep: at start, submissions left in ``scoring`` past their lease go back to
-``queued`` and every queued submission is published again (a message lost with a crashed
-broker or a failed publish is recovered; duplicates are no-ops). After that, every
-``PHYSREG_SWEEP_INTERVAL_S`` it republishes only the submissions whose lease just ran out.
+The sweep: at start, submissions left in ``scoring`` past their lease, or whose scorer is gone
+(:mod:`service.heartbeat`), go back to ``queued`` and every queued submission is published again
+(a message lost with a crashed broker or a failed publish is recovered; duplicates are no-ops).
+After that, every ``PHYSREG_SWEEP_INTERVAL_S`` it republishes the submissions it just requeued and
+those queued for longer than ``PHYSREG_REPUBLISH_AFTER_S`` (accepted while the broker was down).
 """
 from __future__ import annotations
 
@@ -18,13 +19,18 @@ import os
 import signal
 import socket
 import threading
+import time
 from typing import Callable
 
 log = logging.getLogger(__name__)
 
 
 class LeaseSweeper:
-    """Requeue submissions stuck in ``scoring`` past their lease and hand them to ``enqueue``."""
+    """Requeue submissions stuck in ``scoring`` (lease expired, scorer gone or silent) and hand them to
+    ``enqueue``; republish rows queued longer than ``republish_after_s`` (a publish lost while the
+    broker was down), each at most once per ``REPUBLISH_EVERY`` x that age from this sweeper."""
+
+    REPUBLISH_EVERY = 6.0
 
     def __init__(self, session_factory, settings, enqueue: Callable[[int], object], interval_s: float | None = None):
         self.factory, self.settings, self.enqueue = session_factory, settings, enqueue
@@ -32,20 +38,41 @@ class LeaseSweeper:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started_ok = True
+        self._published: dict[int, float] = {}  # id -> monotonic time this sweeper last published it
+
+    def _old_queued(self, s, now) -> set[int]:
+        from datetime import timedelta
+
+        from sqlalchemy import select
+
+        from service.models import Submission
+
+        cutoff = now - timedelta(seconds=self.settings.republish_after_s)
+        ids = set(s.scalars(select(Submission.id).where(Submission.status == "queued",
+                                                        Submission.created_at < cutoff)))
+        t, every = time.monotonic(), self.REPUBLISH_EVERY * self.settings.republish_after_s
+        self._published = {i: t0 for i, t0 in self._published.items() if i in ids}
+        return {i for i in ids if t - self._published.get(i, -1e18) >= every}
 
     def sweep(self, republish_all: bool = False) -> list[int]:
         from sqlalchemy import select
 
         from service import crud
+        from service.heartbeat import expire_dead
         from service.models import Submission, utcnow
 
         with self.factory() as s:
+            expire_dead(s, self.settings.heartbeat_timeout_s)
+        with self.factory() as s:
+            now = utcnow()
             stale = set(s.scalars(select(Submission.id).where(
-                Submission.status == "scoring", Submission.lease_expires_at < utcnow())))
+                Submission.status == "scoring", Submission.lease_expires_at < now)))
+            old = self._old_queued(s, now)
             queued = crud.requeue_stale(s, self.settings.max_attempts)
-        ids = queued if republish_all else [i for i in queued if i in stale]
+        ids = queued if republish_all else [i for i in queued if i in stale or i in old]
         for sid in ids:
             self.enqueue(sid)
+            self._published[sid] = time.monotonic()
         if ids:
             log.info("sweep published %d submission(s): %s", len(ids), ids[:20])
         return ids

@@ -11,6 +11,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
 from ... import crud
+from ...backlog import check_backlog
 from ...config import Settings
 from ...db import writing
 from ...ingest import Declared, IngestError, validate_submission
@@ -71,6 +72,7 @@ def _parse_form(fields: dict[str, str]) -> _Form:
 def _limit(factory, settings: Settings, case_id: str, team_id: int):
     with factory() as s:
         case = get_case_or_404(s, case_id)
+        check_backlog(s, settings)  # 429 before the body is read
         return case.id, settings.upload_limit_bytes(crud.largest_case_voxels(s))
 
 
