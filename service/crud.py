@@ -13,6 +13,7 @@ from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from . import names
+from .heartbeat import scorer_id
 from .ingest import IngestError
 from .models import Case, LatestScore, Method, Score, Submission, Suite, Team, utcnow
 
@@ -216,7 +217,8 @@ def claim(session: Session, submission_id: int, lease_s: float, max_attempts: in
                or_(Submission.status == "queued",
                    (Submission.status == "scoring") & (Submission.lease_expires_at < now)))
         .values(status="scoring", attempts=Submission.attempts + 1, started_at=now,
-                lease_expires_at=now + timedelta(seconds=lease_s), error=None)
+                lease_expires_at=now + timedelta(seconds=lease_s), error=None,
+                scorer=scorer_id(), heartbeat_at=now)
         .execution_options(synchronize_session=False))
     session.commit()
     return res.rowcount == 1
