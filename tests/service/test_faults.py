@@ -113,7 +113,9 @@ def pinned_upload(w, server: Server, method: str):
             yield sid
         return
     for attempt in range(5):  # SQLite: catch the attempt between its claim and its write
-        sid = upload(server.url, w["token"], CASE, w["inverse"], f"{method}-{attempt}").json()["id"]
+        r = upload(server.url, w["token"], CASE, w["inverse"], f"{method}-{attempt}")
+        assert r.status_code == 202, r.text
+        sid = r.json()["id"]
         with sqlite_write_locked(w["url"].split("sqlite:///", 1)[1], sid) as caught:
             if caught:
                 yield sid
@@ -235,6 +237,7 @@ def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, red
             def one(i):
                 t = time.perf_counter()
                 r = upload(server.url, world["token"], CASE, world["inverse"], f"m{i}")
+                assert r.status_code == 202, r.text
                 return r.status_code, r.json()["id"], time.perf_counter() - t
 
             poller = threading.Thread(target=poll)

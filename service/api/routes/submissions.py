@@ -111,6 +111,8 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         except IntegrityError:  # a concurrent first upload created the same method
             s.rollback()
             method = crud.get_method(s, team, form.method)
+        s.commit()  # end any read; the next transaction reads then writes, so it must begin as a writer
+        writing(s)  # (SQLite: a deferred read-then-write transaction fails at once when another wrote)
         crud.reserve_hidden_slot(s, method, case, up.sha256)  # README "Hidden-suite policy"
         rel = commit_upload(up, settings.data_dir, case.id)
         sub = Submission(method_id=method.id, case_id=case.id, file_path=str(rel), filename=up.filename,
