@@ -110,8 +110,10 @@ def _protocol_class():
             super().__init__(*args, **kwargs)
             self._in_head, self._head_bytes, self._tail = True, 0, b""
 
-        def on_message_begin(self) -> None:
-            super().on_message_begin()
+        def on_message_complete(self) -> None:
+            # The next request on this connection starts a new head. (Not in on_message_begin: the
+            # parser calls it while parsing the very chunk that data_received has just counted.)
+            super().on_message_complete()
             self._in_head, self._head_bytes, self._tail = True, 0, b""
 
         def on_headers_complete(self) -> None:

@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 def physreg_cmd() -> list[str]:
     exe = Path(sys.executable).parent / "physreg"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "physreg"]
 
 
 def free_port() -> int:
