@@ -34,7 +34,7 @@ def create_team(session: Session, name: str) -> tuple[Team, str]:
     """
     names.check_team_name(name)
     if session.scalar(select(Team.id).where(Team.name == name)) is not None:
-        raise IngestError("team_exists", f"team {name!r} exists", "pick another name", 409)
+        raise IngestError("team_exists", f"team {name!r} exists", "pick another name")
     key_id, secret = secrets.token_hex(8), secrets.token_urlsafe(32)
     team = Team(name=name, key_id=key_id, token_hash=hash_secret(secret))
     session.add(team)

@@ -76,4 +76,6 @@ AdminDep = Annotated[None, Depends(require_admin)]
 CaseIdPath = Annotated[str, Path(description="case id (unique across suites)", examples=["pelvis-v1-001"])]
 SuitePath = Annotated[str, Path(description="suite name", examples=["pelvis-v1"])]
 FileNamePath = Annotated[str, Path(description="file to download", examples=["deformed.nii.gz"])]
-SubmissionIdPath = Annotated[int, Path(description="submission id", examples=[42])]
+# ids are 32-bit integer columns (PostgreSQL INTEGER); a larger id is a 422, not a database error
+MAX_ID = 2**31 - 1
+SubmissionIdPath = Annotated[int, Path(description="submission id", examples=[42], ge=1, le=MAX_ID)]
