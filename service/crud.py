@@ -187,7 +187,7 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
                           f"method {method.name!r} already has a submission for hidden case {case.case_id}",
                           "a hidden suite scores one submission per method and case: upload a new version "
                           "under a new method name (it starts over on every case and counts against the "
-                          "daily limits)", 409)
+                          "daily limits)")
 
 
 def submissions_today(session: Session, method_id: int, suite_id: int, now: datetime | None = None) -> int:

@@ -24,6 +24,7 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table("submissions", schema=None) as batch_op:
-        batch_op.drop_column("heartbeat_at")
-        batch_op.drop_column("scorer")
+    # Not batch mode: on SQLite it would copy and DROP the submissions table, and with foreign keys
+    # on that DROP cascades to every score. SQLite >= 3.35 drops a column in place.
+    op.execute("ALTER TABLE submissions DROP COLUMN heartbeat_at")
+    op.execute("ALTER TABLE submissions DROP COLUMN scorer")

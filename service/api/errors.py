@@ -8,7 +8,7 @@ INGEST_STATUS = {
     "bad_multipart": 400, "bad_filename": 400, "bad_content_type": 400,
     "too_large": 413, "field_too_large": 413, "too_many_parts": 413,
     "unknown_format": 415, "not_multipart": 415,
-    "header_too_large": 431, "team_exists": 409,
+    "header_too_large": 431, "team_exists": 409, "hidden_resubmission": 409,
     "storage_unavailable": 503, "storage_full": 507,
 }
 

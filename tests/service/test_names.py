@@ -45,7 +45,7 @@ def test_bad_method_names_are_refused_everywhere(api, case, name):
     assert 400 <= r.status_code < 500 and set(r.json()["error"]) == {"code", "message", "hint"}, r.text
     r = api.upload("n1", truth_inverse(case), method=name)
     assert 400 <= r.status_code < 500, r.text
-    assert r.json()["error"]["code"] in ("bad_method_name", "missing_method", "bad_method"), r.text
+    assert r.json()["error"]["code"] in ("bad_method_name", "missing_method"), r.text
     assert _counts(api) == before and uploads_on_disk(api.settings) == []
 
 

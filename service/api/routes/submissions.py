@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import logging
 import math
-import unicodedata
 from dataclasses import dataclass
 
 from fastapi import APIRouter, Request
@@ -11,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
-from ... import crud
+from ... import crud, names
 from ...backlog import check_backlog
 from ...config import Settings
 from ...db import writing
@@ -54,11 +53,7 @@ def _parse_form(fields: dict[str, str]) -> _Form:
     method = fields.get("method", "").strip()
     if not method:
         raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME")
-    if len(method) > 100:
-        raise IngestError("bad_method", "method names are at most 100 characters", "")
-    if any(unicodedata.category(c) in ("Cc", "Cf") for c in method):  # NUL, CR/LF, bidi overrides
-        raise IngestError("bad_method", "the method name contains control or formatting characters",
-                          "use letters, digits and . _ + -")
+    names.check_method_name(method)  # the one rule for method names (service.names)
     declared = Declared(*((fields.get(k) or default).strip().lower()
                           for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
     runtime = None
