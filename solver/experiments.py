@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import labels as L
-from .anatomy import build_anatomy
-from .loads import ORGANS, dense_surface_points
-from .scene import GridSpec, MeshSettings, Scene, SurfaceLoad
+from solver import labels as L
+from solver.anatomy import build_anatomy
+from solver.loads import ORGANS, dense_surface_points
+from solver.scene import GridSpec, MeshSettings, Scene, SurfaceLoad
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +35,7 @@ def _grid(quick: bool) -> GridSpec:
 
 
 def _displace_points(sol, pts: np.ndarray) -> np.ndarray:
-    from .raster import interpolate_p1, locate_points
+    from solver.raster import interpolate_p1, locate_points
     ti, bary = locate_points(sol.mesh.nodes, sol.mesh.tets, pts)
     if (ti < 0).any():
         log.warning("%d of %d points outside the mesh; they do not move", int((ti < 0).sum()), len(pts))
@@ -54,8 +54,9 @@ def verification_experiment(quick: bool = True, seed: int = 0, load_scale: float
     The whole region of interest at 2 mm (the pelvis-v1 grid, bladder dome included) in both modes;
     quick simulates day 2 at 2 mm and rebuilds at 4 mm, full at 2 mm + 1 mm near the prostate and 2 mm.
     """
-    from .pipeline import element_strain, solve_level, volume_percentile
-    from .fem import min_jacobian
+    from solver.casestats import element_strain, volume_percentile
+    from solver.fem import min_jacobian
+    from solver.levels import solve_level
 
     t0 = time.perf_counter()
     # closest-point matching needs voxels well below the motion: 2 mm in both modes
@@ -118,7 +119,7 @@ def verification_experiment(quick: bool = True, seed: int = 0, load_scale: float
 
 def pelvis_convergence(quick: bool = True, plot_path: str | Path | None = None, seed: int = 0) -> dict:
     """Field error of exp1 against the finest level vs DOF and time; passed if it decreases monotonically."""
-    from .pipeline import field_difference, sample_solution, solve_level
+    from solver.levels import field_difference, sample_solution, solve_level
 
     levels = [2.0, 1.0, 0.5] if quick else [4.0, 2.0, 1.0]
     scene = Scene(case_id="convergence", suite="verify", grid=_grid(quick), anatomy={"kind": "synthetic", "seed": seed},
@@ -129,13 +130,13 @@ def pelvis_convergence(quick: bool = True, plot_path: str | Path | None = None, 
         t = time.perf_counter()
         sol = solve_level(scene, anat, h)
         elapsed = time.perf_counter() - t
-        fields.append(sample_solution(sol, anat.grid))  # (field, inside)
+        fields.append(sample_solution(sol, anat.grid))
         rows.append({"fine_voxels": h, "h_fine_mm": h * float(min(anat.grid.spacing)), "dof": 3 * sol.mesh.n_nodes,
                      "time_s": elapsed, "iterations": sol.solve["iterations"], "timings": sol.timings})
         del sol
     ref = fields[-1]
     for r, f in zip(rows[:-1], fields[:-1]):
-        d = field_difference(*f, *ref, anat.labels)
+        d = field_difference(f, ref, anat.labels)
         r["error_mm"] = d["domain"]["mean"]
         r["error_prostate_mm"] = d.get("prostate", {}).get("mean")
         r["error_p95_mm"] = d["domain"]["p95"]

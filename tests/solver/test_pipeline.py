@@ -170,8 +170,8 @@ def test_imported_anatomy_gives_the_same_case(tmp_path):
     d["anatomy"] = {"kind": "imported", "labels_path": str(lp), "image_path": str(ip),
                     "label_names": dict(PELVIS_LABELS)}
     imp = Scene.model_validate(d)
-    a, _, _ = simulate(sc, progress=False)
-    b, _, _ = simulate(imp, progress=False)
+    a = simulate(sc, progress=False).case
+    b = simulate(imp, progress=False).case
     for name in ("forward", "inverse", "valid", "reference_image", "deformed_image", "deformed_labels"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert b.scene["anatomy"]["kind"] == "imported" and b.scene["grid"] == a.scene["grid"]
@@ -209,7 +209,7 @@ def test_suites_structure_and_skip(tmp_path):
 
 def test_exp1_is_linear_at_x1_and_moves_the_prostate(surface_case):
     """Experiment 1 at x1: volume p99 principal strain within the linear limit, prostate moves mm."""
-    from solver.pipeline import LINEAR_STRAIN_LIMIT
+    from solver.casestats import LINEAR_STRAIN_LIMIT
     _, path = surface_case
     st = BundleReader(path).stats
     assert st["p99_principal_strain"] <= LINEAR_STRAIN_LIMIT and st["linear_regime"]
@@ -219,7 +219,8 @@ def test_exp1_is_linear_at_x1_and_moves_the_prostate(surface_case):
 
 def test_ladder_strain_grows_linearly_and_is_flagged():
     """The same mesh under x1 and x2: strain and prostate motion double; x2 leaves the linear regime."""
-    from solver.pipeline import LINEAR_STRAIN_LIMIT, element_strain, solve_level, volume_percentile
+    from solver.casestats import LINEAR_STRAIN_LIMIT, element_strain, volume_percentile
+    from solver.levels import solve_level
     sc = _scene(mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False))
     anat = build_anatomy(sc)
     out = {}
@@ -231,44 +232,3 @@ def test_ladder_strain_grows_linearly_and_is_flagged():
     assert out[2.0][0] == pytest.approx(2.0 * out[1.0][0], rel=1e-3)
     assert out[2.0][1] == pytest.approx(2.0 * out[1.0][1], rel=1e-3)
     assert out[1.0][0] <= LINEAR_STRAIN_LIMIT < out[2.0][0]
-
-
-def _diffs(seq):
-    return [{r: {"mean": v} for r, v in d.items()} for d in seq]
-
-
-def test_richardson_estimate_is_exact_for_a_geometric_sequence():
-    from solver.pipeline import level_estimates
-    # errors e_k = E 2^(-p k); differences d_k = e_k - e_k+1
-    for p in (1.0, 1.5, 2.0):
-        e = [0.4 * 2.0 ** (-p * k) for k in range(4)]
-        d = _diffs([{"prostate": e[k] - e[k + 1], "domain": 0.5 * (e[k] - e[k + 1])} for k in range(3)])
-        for k in (1, 2):
-            est = level_estimates(d, [False] * 4, k)
-            assert est["regions"]["prostate"] == pytest.approx(e[k], rel=1e-12)
-            assert est["worst_region"] == "prostate" and "richardson" in est["kind"]["prostate"]
-        last = level_estimates(d, [False] * 4, 3)       # finest: extrapolated from the last difference
-        assert last["regions"]["prostate"] == pytest.approx(e[3], rel=1e-12) and "extrapolated" in last["kind"]["prostate"]
-
-
-def test_estimate_rate_is_clamped_and_local_levels_speak_for_the_prostate_only():
-    from solver.pipeline import level_estimates
-    d = _diffs([{"prostate": 0.8, "rectum": 0.2}, {"prostate": 0.01, "rectum": 0.0}])
-    est = level_estimates(d, [False, False, True], 1)
-    assert est["regions"]["prostate"] == pytest.approx(0.01 * 4 / 3)          # observed rate 6.3 -> 2
-    assert est["regions"]["rectum"] == pytest.approx(0.2)                    # not from the local level's 0.0
-    assert est["worst_region"] == "rectum" and "extrapolated" in est["kind"]["rectum"]
-    slow = level_estimates(_diffs([{"prostate": 0.1}, {"prostate": 0.09}]), [False] * 3, 1)
-    assert slow["regions"]["prostate"] == pytest.approx(0.09 * 2)             # observed 0.15 -> 1
-    two = level_estimates(_diffs([{"prostate": 0.1}]), [False] * 2, 0)
-    assert two["regions"]["prostate"] == pytest.approx(0.2) and "x2" in two["kind"]["prostate"]
-
-
-def test_growing_differences_give_no_optimistic_estimate():
-    from solver.pipeline import level_estimates
-    grow = level_estimates(_diffs([{"prostate": 0.05}, {"prostate": 0.08}]), [False] * 3, 1)
-    assert grow["regions"]["prostate"] == pytest.approx(0.16)  # the larger difference x 2
-    assert "not converging" in grow["kind"]["prostate"]
-    last = level_estimates(_diffs([{"prostate": 0.05}, {"prostate": 0.08}]), [False] * 3, 2)
-    # the finest level: not extrapolated with a clamped rate (0.08 / (2 - 1) = 0.08 would be optimistic)
-    assert last["regions"]["prostate"] == pytest.approx(0.16) and "not converging" in last["kind"]["prostate"]

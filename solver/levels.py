@@ -1,0 +1,255 @@
+"""Mesh levels: solve one level, compare levels, estimate each level's error, pick the one to ship.
+
+The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only
+near the prostate, solver/mesh.py). Levels are solved coarse to fine; after each solve every
+solved level gets a per-region estimate of its mean error (domain, prostate, bladder, rectum;
+``level_estimates``): Richardson from its difference with the next level, with the rate observed
+from the two differences around it clamped to [1, 2] (a difference x2 when no rate is observed),
+or, for the finest solved level, the last difference extrapolated the same way. A local
+(prostate-only) level speaks only for the prostate; other regions keep the extrapolation of the
+last uniform pair. The coarsest level whose worst region estimate is within
+``scene.discretization_tol_mm`` and whose mesh materials agree with the voxel labels (organ
+Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the finest is shipped and the report's
+``warning`` says so. The report records every level's region estimates and the kind of each.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from solver import labels as L
+from solver.anatomy import AnatomyVolume
+from solver.grid import Grid
+from solver.loads import BoundaryConditions, boundary_conditions
+from solver.mesh import PelvisMesh, build_mesh, mesh_label_dice
+
+SCORED_REGIONS = ("prostate", "bladder", "rectum")
+MIN_RATE = 1.0               # staircase geometry: first order; used when no rate can be observed
+MAX_RATE = 2.0               # P1 in L2 at best: observed rates are clamped to [MIN_RATE, MAX_RATE]
+
+
+@dataclass
+class Solution:
+    """One solved mesh level: mesh, boundary conditions, nodal displacement u (N,3) mm."""
+    mesh: PelvisMesh
+    bc: BoundaryConditions
+    u: np.ndarray
+    solve: dict
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class SampledField:
+    """A P1 field at the voxel centres: u (Z,Y,X,3) mm, inside (Z,Y,X) bool, tet_index (Z,Y,X) (-1 outside)."""
+    u: np.ndarray
+    inside: np.ndarray
+    tet_index: np.ndarray
+
+
+@dataclass
+class LevelSelection:
+    """The shipped level's solution and the report of every level solved (JSON-ready dict)."""
+    solution: Solution
+    report: dict
+
+
+def lame_per_element(mesh: PelvisMesh, materials: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Lamé parameters (lambda, mu) per tet (M,) in kPa from the scene's materials."""
+    from solver.fem import lame_parameters
+    ids = np.unique(mesh.material)
+    pos = np.searchsorted(ids, mesh.material)  # one lookup per material, not per element
+    E = np.array([materials[int(m)].E_kPa for m in ids])[pos]
+    nu = np.array([materials[int(m)].nu for m in ids])[pos]
+    return lame_parameters(E, nu)
+
+
+def solve_level(scene, anat: AnatomyVolume, fine_voxels: float, target_labels=None, load=None,
+                target_surfaces=None) -> Solution:
+    """Mesh at one fine size, assemble, apply the (scaled) load, solve."""
+    from solver.fem import assemble_elasticity, solve_elasticity
+
+    t = {}
+    t0 = time.perf_counter()
+    mesh = build_mesh(anat.labels, anat.grid, scene.materials, scene.mesh, fine_voxels)
+    t["mesh"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lam, mu = lame_per_element(mesh, scene.materials)
+    K = assemble_elasticity(mesh.nodes, mesh.tets, lam, mu)
+    t["assemble"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bc = boundary_conditions(mesh, anat.labels, anat.grid, load or scene.load, target_labels, target_surfaces)
+    t["loads"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dofs, vals = bc.fixed_dofs()
+    u, info = solve_elasticity(K, bc.force, dofs, vals, scene.solver_settings(), nodes=mesh.nodes)
+    t["solve"] = time.perf_counter() - t0
+    return Solution(mesh=mesh, bc=bc, u=u, solve=info.to_dict(), timings=t)
+
+
+def sample_solution(sol: Solution, grid: Grid) -> SampledField:
+    """The solution's P1 field at the voxel centres of ``grid``."""
+    from solver.raster import interpolate_p1, locate_voxels
+    ti, bary = locate_voxels(sol.mesh.nodes, sol.mesh.tets, grid)
+    return SampledField(u=interpolate_p1(ti, bary, sol.mesh.tets, sol.u), inside=ti >= 0, tet_index=ti)
+
+
+def region_masks(labels: np.ndarray, inside: np.ndarray) -> dict[str, np.ndarray]:
+    """``domain`` (= inside) and each scored organ's voxels within it."""
+    name_to_id = {v: k for k, v in L.PELVIS_LABELS.items()}
+    out = {"domain": inside}
+    for r in SCORED_REGIONS:
+        out[r] = inside & (labels == name_to_id[r])
+    return out
+
+
+def field_difference(a: SampledField, b: SampledField, labels: np.ndarray) -> dict:
+    """Per-region mean / p95 / max of |a - b| (mm) on voxels inside both meshes, and the worst mean."""
+    d = np.linalg.norm(a.u - b.u, axis=-1)
+    out = {}
+    for r, m in region_masks(labels, a.inside & b.inside).items():
+        if m.any():
+            x = d[m]
+            out[r] = {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+    out["criterion_mm"] = max(v["mean"] for k, v in out.items() if isinstance(v, dict))
+    return out
+
+
+def observed_rate(d_coarse: float | None, d_fine: float) -> tuple[float, float | None]:
+    """Convergence rate from two successive differences, clamped to [MIN_RATE, MAX_RATE].
+
+    Returns (rate used, rate observed or None). Without a usable pair the rate is MIN_RATE,
+    the pessimistic end (first order, as a staircase geometry gives).
+    """
+    if d_coarse is None or not (d_coarse > 0 and d_fine > 0):
+        return MIN_RATE, None
+    obs = float(np.log2(d_coarse / d_fine))
+    return float(np.clip(obs, MIN_RATE, MAX_RATE)), obs
+
+
+def _region_estimate(d, ok: list[int], k: int) -> tuple[float, str] | None:
+    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j."""
+    if k in ok and d(k) is not None:
+        prev = d(k - 1) if (k - 1) in ok else None
+        p, obs = observed_rate(prev, d(k))
+        e = d(k) * 2.0 ** p / (2.0 ** p - 1.0)
+        kind = f"richardson (rate {p:.2f}, observed {obs:.2f})" if obs is not None else "difference x2 (rate 1)"
+        j = k
+    else:
+        below = [j for j in ok if j < k and d(j) is not None]
+        if not below:
+            return None
+        j = below[-1]
+        prev = d(j - 1) if (j - 1) in ok else None
+        p, obs = observed_rate(prev, d(j))
+        # extrapolate level j+1's error, then carry it to k (levels j+1..k did not refine this region)
+        e = d(j) / (2.0 ** p - 1.0)
+        kind = (f"extrapolated from levels {j}-{j + 1} (0-based; rate {p:.2f}" +
+                (f", observed {obs:.2f})" if obs is not None else ", assumed)"))
+    if obs is not None and obs < 0:  # differences grow: no rate to trust, take the larger one x2
+        e, kind = 2.0 * max(prev, d(j)), f"not converging (observed rate {obs:.2f}): larger difference x2"
+    return float(e), kind
+
+
+def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
+    """Estimated error of level k per scored region, from the differences between levels.
+
+    ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is a
+    sub-voxel level refined only near the prostate. With the rate p (observed from the two
+    differences around level k, clamped to [1, 2]; 1 with one difference):
+    - a level with a finer solve: e_k = d_k 2^p / (2^p - 1)  ("richardson"; "difference x2" at p = 1
+      without a rate), since e_k = d_k + e_k+1 and e_k+1 = e_k / 2^p;
+    - the finest solved level: e_k = d_k-1 / (2^p - 1)  ("extrapolated").
+    A comparison with a local (prostate-only) level speaks only for the prostate; the other regions
+    take the extrapolation of the last comparison of two non-local levels.
+    """
+    out = {"regions": {}, "kind": {}}
+    for r in ("domain",) + SCORED_REGIONS:
+        def d(j):
+            return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
+        # comparisons that speak for region r: j where level j+1 refines where r is
+        ok = [j for j in range(len(diffs)) if r == "prostate" or not local[j + 1]]
+        est = _region_estimate(d, ok, k)
+        if est is not None:
+            out["regions"][r], out["kind"][r] = est
+    if out["regions"]:
+        worst = max(out["regions"], key=out["regions"].get)
+        out["estimate_mm"] = out["regions"][worst]
+        out["worst_region"] = worst
+    else:
+        out["estimate_mm"] = None
+    return out
+
+
+def organ_dice_ok(dice: dict, floor: float) -> bool:
+    """True if every scored organ present in ``dice`` reaches ``floor``."""
+    return all((dice.get(o) or 0.0) >= floor for o in SCORED_REGIONS if o in dice)
+
+
+def _first_eligible(diffs, local, dices, tol, floor) -> int | None:
+    """The coarsest solved level whose estimate is within ``tol`` with organ Dice ok."""
+    for j in range(len(dices)):
+        est = level_estimates(diffs, local, j)
+        if est["estimate_mm"] is not None and est["estimate_mm"] <= tol and organ_dice_ok(dices[j], floor):
+            return j
+    return None
+
+
+def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, load=None,
+                               progress=None) -> LevelSelection:
+    """Solve levels coarse to fine until one is eligible (estimate <= tol, organ Dice ok); ship the coarsest."""
+    levels = list(scene.mesh.levels)
+    tol = scene.discretization_tol_mm
+    report = {"tolerance_mm": tol, "levels": [],
+              "criterion": "max over domain/prostate/bladder/rectum of the estimated mean |u_k - u| (mm)"}
+    if not scene.mesh.select_level or len(levels) == 1:
+        sol = solve_level(scene, anat, levels[0], target_labels, load)
+        report["levels"].append({"fine_voxels": levels[0], "n_dof": 3 * sol.mesh.n_nodes, "estimate_mm": None})
+        report.update(chosen_fine_voxels=levels[0], estimate_mm=None, met=None, kind=None,
+                      warning="no discretization estimate (a single mesh level)")
+        return LevelSelection(sol, report)
+    local = [h < 1.0 and scene.mesh.subvoxel_margin_mm is not None for h in levels]
+    floor = scene.mesh.min_organ_dice
+    sols, fields, dices, diffs = [], [], [], []
+    chosen = None
+    for k, h in enumerate(levels):
+        sols.append(solve_level(scene, anat, h, target_labels, load))
+        fields.append(sample_solution(sols[-1], anat.grid))
+        dices.append(mesh_label_dice(sols[-1].mesh, anat.labels, anat.grid, tet_index=fields[-1].tet_index))
+        if progress is not None:
+            progress.set_postfix_str(f"level {h:g} vox: {3 * sols[-1].mesh.n_nodes} dof")
+        if k == 0:
+            continue
+        diffs.append(field_difference(fields[k - 1], fields[k], anat.labels))
+        fields[k - 1] = None
+        chosen = _first_eligible(diffs, local[: k + 1], dices, tol, floor)
+        if chosen is not None:
+            break
+    last = len(sols) - 1
+    chosen = last if chosen is None else chosen
+    for j in range(last + 1):
+        est = level_estimates(diffs, local[: last + 1], j)
+        entry = {"fine_voxels": levels[j], "n_dof": 3 * sols[j].mesh.n_nodes,
+                 "local_refinement": local[j], "estimate_mm": est["estimate_mm"],
+                 "region_estimates_mm": est["regions"], "kind": est["kind"],
+                 "organ_dice": dices[j], "dice_ok": organ_dice_ok(dices[j], floor)}
+        if j < len(diffs):
+            entry["difference_to_next"] = diffs[j]
+        report["levels"].append(entry)
+    _summarize(report, levels, chosen, tol)
+    return LevelSelection(sols[chosen], report)
+
+
+def _summarize(report: dict, levels: list[float], chosen: int, tol: float) -> None:
+    """The chosen level's figures and, if it misses the tolerance, a warning (in place)."""
+    ch = report["levels"][chosen]
+    est = ch["estimate_mm"]
+    report.update(chosen_fine_voxels=levels[chosen], estimate_mm=est, met=bool(est is not None and est <= tol),
+                  estimate_region=max(ch["region_estimates_mm"], key=ch["region_estimates_mm"].get),
+                  kind=ch["kind"])
+    report["kind_worst"] = ch["kind"][report["estimate_region"]]
+    if not report["met"]:
+        report["warning"] = (f"no mesh level meets the discretization tolerance {tol} mm; shipped "
+                             f"{levels[chosen]:g} voxels with an estimated error of {est:.3g} mm "
+                             f"({report['estimate_region']}: {report['kind_worst']})")

@@ -1,0 +1,42 @@
+"""Discretization estimate and level selection (solver/levels.py): exact on geometric sequences, never optimistic."""
+import pytest
+
+from solver.levels import level_estimates
+
+
+def _diffs(seq):
+    return [{r: {"mean": v} for r, v in d.items()} for d in seq]
+
+
+def test_richardson_estimate_is_exact_for_a_geometric_sequence():
+    # errors e_k = E 2^(-p k); differences d_k = e_k - e_k+1
+    for p in (1.0, 1.5, 2.0):
+        e = [0.4 * 2.0 ** (-p * k) for k in range(4)]
+        d = _diffs([{"prostate": e[k] - e[k + 1], "domain": 0.5 * (e[k] - e[k + 1])} for k in range(3)])
+        for k in (1, 2):
+            est = level_estimates(d, [False] * 4, k)
+            assert est["regions"]["prostate"] == pytest.approx(e[k], rel=1e-12)
+            assert est["worst_region"] == "prostate" and "richardson" in est["kind"]["prostate"]
+        last = level_estimates(d, [False] * 4, 3)       # finest: extrapolated from the last difference
+        assert last["regions"]["prostate"] == pytest.approx(e[3], rel=1e-12) and "extrapolated" in last["kind"]["prostate"]
+
+
+def test_estimate_rate_is_clamped_and_local_levels_speak_for_the_prostate_only():
+    d = _diffs([{"prostate": 0.8, "rectum": 0.2}, {"prostate": 0.01, "rectum": 0.0}])
+    est = level_estimates(d, [False, False, True], 1)
+    assert est["regions"]["prostate"] == pytest.approx(0.01 * 4 / 3)          # observed rate 6.3 -> 2
+    assert est["regions"]["rectum"] == pytest.approx(0.2)                    # not from the local level's 0.0
+    assert est["worst_region"] == "rectum" and "extrapolated" in est["kind"]["rectum"]
+    slow = level_estimates(_diffs([{"prostate": 0.1}, {"prostate": 0.09}]), [False] * 3, 1)
+    assert slow["regions"]["prostate"] == pytest.approx(0.09 * 2)             # observed 0.15 -> 1
+    two = level_estimates(_diffs([{"prostate": 0.1}]), [False] * 2, 0)
+    assert two["regions"]["prostate"] == pytest.approx(0.2) and "x2" in two["kind"]["prostate"]
+
+
+def test_growing_differences_give_no_optimistic_estimate():
+    grow = level_estimates(_diffs([{"prostate": 0.05}, {"prostate": 0.08}]), [False] * 3, 1)
+    assert grow["regions"]["prostate"] == pytest.approx(0.16)  # the larger difference x 2
+    assert "not converging" in grow["kind"]["prostate"]
+    last = level_estimates(_diffs([{"prostate": 0.05}, {"prostate": 0.08}]), [False] * 3, 2)
+    # the finest level: not extrapolated with a clamped rate (0.08 / (2 - 1) = 0.08 would be optimistic)
+    assert last["regions"]["prostate"] == pytest.approx(0.16) and "not converging" in last["kind"]["prostate"]
