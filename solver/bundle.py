@@ -16,7 +16,7 @@ import numpy as np
 
 from .grid import Grid
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: stats carry truth_uncertainty_mm per region, box_sensitivity, discretization_estimate_kind
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")
@@ -147,7 +147,8 @@ class BundleReader:
         version = int(self._f.attrs.get("format_version", -1))
         if version != FORMAT_VERSION:
             self._f.close()
-            raise BundleError(f"{self.path.name}: format_version {version}, this code reads {FORMAT_VERSION}")
+            raise BundleError(f"{self.path.name}: format_version {version}, this code reads {FORMAT_VERSION}"
+                              + ("; rebuild it (physreg build-suite NAME --force)" if 0 < version < FORMAT_VERSION else ""))
 
     def __enter__(self):
         return self

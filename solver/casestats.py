@@ -38,7 +38,7 @@ def volume_percentile(values: np.ndarray, nodes: np.ndarray, tets: np.ndarray, q
 
 
 def strain_stats(nodes: np.ndarray, tets: np.ndarray, u: np.ndarray) -> tuple[dict, list[str]]:
-    """Strain regime figures of a field and the warning if linear elasticity is not honest there."""
+    """Strain regime figures of a field on ``tets`` and the warning if linear elasticity is not honest there."""
     strain = element_strain(nodes, tets, u)
     vol = tet_volumes(nodes, tets)
     p99 = volume_percentile(strain, nodes, tets, 0.99)
@@ -64,7 +64,8 @@ def case_stats(sol, anat: AnatomyVolume, dice: dict, level_report: dict, materia
     folded = bool((detj <= 0).any())
     if folded:
         warnings.append(f"the load folds the mesh: {int((detj <= 0).sum())} elements with det(I+grad u) <= 0")
-    strain, strain_warnings = strain_stats(mesh.nodes, mesh.tets, sol.u)
+    roi = mesh.tets if mesh.in_roi is None else mesh.tets[mesh.in_roi]  # not the box padding
+    strain, strain_warnings = strain_stats(mesh.nodes, roi, sol.u)
     warnings += strain_warnings
     if level_report.get("warning"):
         warnings.append(level_report["warning"])

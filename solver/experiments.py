@@ -71,8 +71,9 @@ def verification_experiment(quick: bool = True, seed: int = 0, load_scale: float
     # day 2: parametric bladder filling and rectal distension on a finer mesh
     day2_fine, rebuild_fine = (1.0, 2.0) if quick else (0.5, 1.0)
     day2 = solve_level(scene, anat, day2_fine)
-    strain = element_strain(day2.mesh.nodes, day2.mesh.tets, day2.u)
-    day2_strain = {"p99": volume_percentile(strain, day2.mesh.nodes, day2.mesh.tets, 0.99),
+    roi = day2.mesh.tets[day2.mesh.in_roi]  # the image ROI, not the mechanical box's padding
+    strain = element_strain(day2.mesh.nodes, roi, day2.u)
+    day2_strain = {"p99": volume_percentile(strain, day2.mesh.nodes, roi, 0.99),
                    "max": float(strain.max()),
                    "min_det_jacobian": float(min_jacobian(day2.mesh.nodes, day2.mesh.tets, day2.u).min())}
     # day-2 "segmentation": the bladder and rectum surface meshes of day 2 (day-1 surfaces

@@ -2,12 +2,13 @@
 
 The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only
 near the prostate, solver/mesh.py). Levels are solved coarse to fine; after each solve every
-solved level gets a per-region estimate of its mean error (domain, prostate, bladder, rectum;
+solved level gets a per-region estimate of its mean error (domain and every labelled region;
 ``level_estimates``): Richardson from its difference with the next level, with the rate observed
 from the two differences around it clamped to [1, 2] (a difference x2 when no rate is observed),
-or, for the finest solved level, the last difference extrapolated the same way. A local
-(prostate-only) level speaks only for the prostate; other regions keep the extrapolation of the
-last uniform pair. The coarsest level whose worst region estimate is within
+or, for the finest solved level, the last difference extrapolated the same way. Only uniform levels
+(every interface refined) are solved: a local (prostate-only) sub-voxel level misses the error
+carried in from the coarse surroundings (an audit found a 1 mm uniform re-solve 2.2x further
+from the shipped field than the local estimate said), so it is skipped and reported. The coarsest level whose worst region estimate is within
 ``scene.discretization_tol_mm`` and whose mesh materials agree with the voxel labels (organ
 Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the finest is shipped and the report's
 ``warning`` says so. The report records every level's region estimates and the kind of each.
@@ -50,9 +51,12 @@ class SampledField:
 
 @dataclass
 class LevelSelection:
-    """The shipped level's solution and the report of every level solved (JSON-ready dict)."""
+    """The shipped level's solution, the report of every level solved (JSON-ready dict), and the
+    coarsest level's fine size and sampled field (for the outer-box sensitivity, solver/uncertainty.py)."""
     solution: Solution
     report: dict
+    coarsest_voxels: float
+    coarsest: SampledField
 
 
 def lame_per_element(mesh: PelvisMesh, materials: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -66,13 +70,14 @@ def lame_per_element(mesh: PelvisMesh, materials: dict) -> tuple[np.ndarray, np.
 
 
 def solve_level(scene, anat: AnatomyVolume, fine_voxels: float, target_labels=None, load=None,
-                target_surfaces=None) -> Solution:
-    """Mesh at one fine size, assemble, apply the (scaled) load, solve."""
+                target_surfaces=None, box_margin_mm: float | None = None) -> Solution:
+    """Mesh at one fine size (mechanical box grown by ``box_margin_mm``, default the scene's), assemble,
+    apply the (scaled) load, solve."""
     from solver.fem import assemble_elasticity, solve_elasticity
 
     t = {}
     t0 = time.perf_counter()
-    mesh = build_mesh(anat.labels, anat.grid, scene.materials, scene.mesh, fine_voxels)
+    mesh = build_mesh(anat.labels, anat.grid, scene.materials, scene.mesh, fine_voxels, box_margin_mm)
     t["mesh"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     lam, mu = lame_per_element(mesh, scene.materials)
@@ -95,23 +100,34 @@ def sample_solution(sol: Solution, grid: Grid) -> SampledField:
     return SampledField(u=interpolate_p1(ti, bary, sol.mesh.tets, sol.u), inside=ti >= 0, tet_index=ti)
 
 
-def region_masks(labels: np.ndarray, inside: np.ndarray) -> dict[str, np.ndarray]:
-    """``domain`` (= inside) and each scored organ's voxels within it."""
-    name_to_id = {v: k for k, v in L.PELVIS_LABELS.items()}
+def region_masks(labels: np.ndarray, inside: np.ndarray, labels_table: dict | None = None) -> dict[str, np.ndarray]:
+    """``domain`` (= ``inside``) and every labelled region within it, named as the scorer names them."""
+    table = L.PELVIS_LABELS if labels_table is None else labels_table
     out = {"domain": inside}
-    for r in SCORED_REGIONS:
-        out[r] = inside & (labels == name_to_id[r])
+    for lid, name in sorted(table.items()):
+        m = inside & (labels == lid)
+        if m.any():
+            out[name] = m
     return out
 
 
-def field_difference(a: SampledField, b: SampledField, labels: np.ndarray) -> dict:
-    """Per-region mean / p95 / max of |a - b| (mm) on voxels inside both meshes, and the worst mean."""
+def elastic_mask(labels: np.ndarray, materials: dict) -> np.ndarray:
+    """Voxels labelled with an elastic material (the scored tissue), (Z,Y,X) bool."""
+    return np.isin(labels, [lid for lid, m in materials.items() if m.role == "elastic"])
+
+
+def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, scored: np.ndarray | None = None,
+                     labels_table: dict | None = None) -> dict:
+    """Per-region mean / p95 / max of |a - b| (mm) on voxels inside both meshes (and ``scored``).
+
+    Regions are ``domain`` and each label present; ``criterion_mm`` is the worst region mean.
+    """
     d = np.linalg.norm(a.u - b.u, axis=-1)
+    both = a.inside & b.inside if scored is None else a.inside & b.inside & scored
     out = {}
-    for r, m in region_masks(labels, a.inside & b.inside).items():
-        if m.any():
-            x = d[m]
-            out[r] = {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+    for r, m in region_masks(labels, both, labels_table).items():
+        x = d[m]
+        out[r] = {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
     out["criterion_mm"] = max(v["mean"] for k, v in out.items() if isinstance(v, dict))
     return out
 
@@ -161,15 +177,17 @@ def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
     - a level with a finer solve: e_k = d_k 2^p / (2^p - 1)  ("richardson"; "difference x2" at p = 1
       without a rate), since e_k = d_k + e_k+1 and e_k+1 = e_k / 2^p;
     - the finest solved level: e_k = d_k-1 / (2^p - 1)  ("extrapolated").
-    A comparison with a local (prostate-only) level speaks only for the prostate; the other regions
-    take the extrapolation of the last comparison of two non-local levels.
+    Only comparisons of two uniform levels count: a local (prostate-only) level does not see the error
+    carried in from the coarse surroundings, so for every region, the prostate included, a local
+    level keeps the extrapolation of the last uniform pair.
     """
     out = {"regions": {}, "kind": {}}
-    for r in ("domain",) + SCORED_REGIONS:
+    names = {r for dj in diffs for r, v in dj.items() if isinstance(v, dict)}
+    for r in ["domain"] + sorted(names - {"domain"}):
         def d(j):
             return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
-        # comparisons that speak for region r: j where level j+1 refines where r is
-        ok = [j for j in range(len(diffs)) if r == "prostate" or not local[j + 1]]
+        # only comparisons of two uniform levels speak: a local level leaves the surroundings' error
+        ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
         est = _region_estimate(d, ok, k)
         if est is not None:
             out["regions"][r], out["kind"][r] = est
@@ -180,6 +198,13 @@ def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
     else:
         out["estimate_mm"] = None
     return out
+
+
+def uniform_levels(scene) -> list[float]:
+    """The scene's levels that refine every interface (a sub-voxel level with a margin is local)."""
+    local = scene.mesh.subvoxel_margin_mm is not None
+    out = [h for h in scene.mesh.levels if not (local and h < 1.0)]
+    return out or [scene.mesh.levels[0]]
 
 
 def organ_dice_ok(dice: dict, floor: float) -> bool:
@@ -199,19 +224,23 @@ def _first_eligible(diffs, local, dices, tol, floor) -> int | None:
 def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, load=None,
                                progress=None) -> LevelSelection:
     """Solve levels coarse to fine until one is eligible (estimate <= tol, organ Dice ok); ship the coarsest."""
-    levels = list(scene.mesh.levels)
     tol = scene.discretization_tol_mm
     report = {"tolerance_mm": tol, "levels": [],
-              "criterion": "max over domain/prostate/bladder/rectum of the estimated mean |u_k - u| (mm)"}
+              "criterion": "max over the scored regions of the estimated mean |u_k - u| (mm), uniform levels"}
+    levels = uniform_levels(scene)
+    skipped = [h for h in scene.mesh.levels if h not in levels]
+    if skipped:
+        report["skipped_local_levels"] = skipped
     if not scene.mesh.select_level or len(levels) == 1:
         sol = solve_level(scene, anat, levels[0], target_labels, load)
         report["levels"].append({"fine_voxels": levels[0], "n_dof": 3 * sol.mesh.n_nodes, "estimate_mm": None})
         report.update(chosen_fine_voxels=levels[0], estimate_mm=None, met=None, kind=None,
                       warning="no discretization estimate (a single mesh level)")
-        return LevelSelection(sol, report)
-    local = [h < 1.0 and scene.mesh.subvoxel_margin_mm is not None for h in levels]
+        return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
+    local = [False] * len(levels)
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []
+    elastic = elastic_mask(anat.labels, scene.materials)
     chosen = None
     for k, h in enumerate(levels):
         sols.append(solve_level(scene, anat, h, target_labels, load))
@@ -221,8 +250,9 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
             progress.set_postfix_str(f"level {h:g} vox: {3 * sols[-1].mesh.n_nodes} dof")
         if k == 0:
             continue
-        diffs.append(field_difference(fields[k - 1], fields[k], anat.labels))
-        fields[k - 1] = None
+        diffs.append(field_difference(fields[k - 1], fields[k], anat.labels, elastic, anat.labels_table))
+        if k > 1:
+            fields[k - 1] = None  # the coarsest stays for the box sensitivity
         chosen = _first_eligible(diffs, local[: k + 1], dices, tol, floor)
         if chosen is not None:
             break
@@ -238,7 +268,7 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
             entry["difference_to_next"] = diffs[j]
         report["levels"].append(entry)
     _summarize(report, levels, chosen, tol)
-    return LevelSelection(sols[chosen], report)
+    return LevelSelection(sols[chosen], report, levels[0], fields[0])
 
 
 def _summarize(report: dict, levels: list[float], chosen: int, tol: float) -> None:

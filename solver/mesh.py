@@ -40,6 +40,7 @@ class PelvisMesh:
     sets: dict[str, np.ndarray] = field(default_factory=dict)   # node index sets
     faces: dict[str, np.ndarray] = field(default_factory=dict)  # (F,3) oriented face sets
     info: dict = field(default_factory=dict)
+    in_roi: np.ndarray | None = None  # (M,) bool: tet centroid inside the image ROI (not the box padding)
 
     @property
     def n_nodes(self) -> int:
@@ -89,15 +90,24 @@ def interface_voxels(cls: np.ndarray) -> np.ndarray:
     return out
 
 
-def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float):
-    """Graded Kuhn mesh of the grid box in index space: (p (N,3), t (M,4), rounds)."""
+def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
+               box_margin_mm: float | None = None):
+    """Graded Kuhn mesh of the mechanical box in index space: (p (N,3), t (M,4), rounds).
+
+    The box is the grid's, grown by ``box_margin_mm`` (default ``settings.box_margin_mm``) on every
+    side in whole coarse cells; the padding is never refined and takes the nearest ROI label.
+    """
     from skfem import MeshTet
 
     c = int(settings.coarse_voxels)
-    axes = []
-    for n in grid.size:
+    axes, roi_hi = [], []
+    margin_mm = float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0))
+    for n, s in zip(grid.size, grid.spacing):
         ncell = int(np.ceil(n / c))
-        axes.append(-0.5 + c * np.arange(ncell + 1, dtype=np.float64))
+        pad = int(np.ceil(margin_mm / (c * float(s)) - 1e-9))  # whole coarse cells beyond the image ROI
+        axes.append(-0.5 + c * np.arange(-pad, ncell + pad + 1, dtype=np.float64))
+        roi_hi.append(-0.5 + c * ncell)
+    roi_hi = np.asarray(roi_hi)
     m = MeshTet.init_tensor(*axes)
     cls = material_classes(labels, materials)
     rigid = np.isin(labels, [lid for lid, mat in materials.items() if mat.role == "rigid"])
@@ -128,11 +138,15 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
             break
         above_floor = h > floor_h * 1.001
         cen = p[t].mean(axis=1)
+        # the padding beyond the image ROI keeps its coarse cells (refined only to keep the mesh conforming)
+        in_roi = np.all((cen > -0.5) & (cen < roi_hi), axis=1)
+        big &= in_roi
+        above_floor &= in_roi
         reach = SQRT3_2 * h + 0.5 + settings.band * h
         d_pr_c = _sample_nearest(d_pr, cen)
         near_if = _sample_nearest(d_if, cen) <= reach
         near_pr = d_pr_c <= reach + margin
-        near_bone = (h > bone_h * 1.001) & (_sample_nearest(d_bone, cen) <= reach)
+        near_bone = in_roi & (h > bone_h * 1.001) & (_sample_nearest(d_bone, cen) <= reach)
         near_sub = big & ~above_floor & (d_pr_c <= reach + sub_margin)
         marked = np.nonzero((above_floor & (near_if | near_pr)) | near_bone | near_sub)[0]
         if marked.size == 0:
@@ -145,10 +159,11 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
 _FACE_IDX = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for a positive tet
 
 
-def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float) -> PelvisMesh:
+def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
+               box_margin_mm: float | None = None) -> PelvisMesh:
     """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc)."""
     t0 = time.perf_counter()
-    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels)
+    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
     t_refine = time.perf_counter() - t0
     p_phys = grid.index_to_physical(p_idx)
     vol = _volumes(p_phys, t_all)
@@ -199,6 +214,8 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     new_id[used] = np.arange(used.sum())
     tets = new_id[t_all[keep]].astype(np.int32)
     material = mat_all[keep]
+    n_idx = np.asarray(grid.size, float)
+    in_roi = np.all((cen[keep] > -0.5) & (cen[keep] < n_idx - 0.5), axis=1)
     nodes = p_phys[used]
 
     # boundary faces of the kept mesh and what lies beyond them
@@ -229,6 +246,8 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     info = {"fine_voxels": float(fine_voxels), "coarse_voxels": int(settings.coarse_voxels),
             "refine_rounds": rounds, "n_nodes": int(nodes.shape[0]), "n_tets": int(tets.shape[0]),
             "n_tets_box": int(M), "dropped_unanchored_tets": dropped,
+            "box_margin_mm": float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0)),
+            "box_mm": [p_phys.min(axis=0).tolist(), p_phys.max(axis=0).tolist()],
             "h_fine_mm": float(fine_voxels * min(grid.spacing)),
             "tets_per_label": {L.PELVIS_LABELS.get(int(k), str(k)): int((material == k).sum())
                                for k in np.unique(material)},
@@ -236,7 +255,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     log.info("mesh fine=%.3g vox: %d nodes, %d tets (%.2f s)", fine_voxels, nodes.shape[0], tets.shape[0],
              info["time_s"])
     return PelvisMesh(nodes=nodes, tets=tets, material=material, fine_voxels=float(fine_voxels),
-                      sets=sets, faces=faces, info=info)
+                      sets=sets, faces=faces, info=info, in_roi=in_roi)
 
 
 def mesh_label_dice(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, tet_index: np.ndarray | None = None) -> dict:

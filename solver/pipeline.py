@@ -1,7 +1,8 @@
 """One case end to end: scene -> anatomy -> mesh -> FEM -> truth fields -> images -> bundle.
 
 ``build_case(scene, out_dir)`` writes ``out_dir/<suite>/<case_id>.h5`` and returns its path;
-``simulate(scene)`` does everything but the write and returns a ``SimulatedCase``. This module
+``simulate(scene)`` does everything but the write and returns a ``SimulatedCase``; its stats
+carry ``truth_uncertainty_mm`` per scored region (solver/uncertainty.py). This module
 only orchestrates: the mesh level and its discretization estimate come from solver/levels.py,
 the case statistics from solver/casestats.py, the truth fields from solver/truth.py.
 """
@@ -21,6 +22,7 @@ from solver.casestats import case_stats
 from solver.imaging import warp_image, warp_labels
 from solver.levels import Solution, solve_with_level_selection
 from solver.mesh import mesh_label_dice
+from solver.uncertainty import box_sensitivity, estimate_kind, truth_uncertainty
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +72,7 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     from solver.truth import truth_fields
 
     timings: dict = {}
-    bar = tqdm(total=5, desc=scene.case_id, disable=not progress, unit="stage", leave=True)
+    bar = tqdm(total=6, desc=scene.case_id, disable=not progress, unit="stage", leave=True)
     t_all = time.perf_counter()
 
     def stage(name, key, fn, *a, **kw):
@@ -86,6 +88,7 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     sel = stage("mesh+solve", "mesh_and_solve", solve_with_level_selection, scene, anat, progress=bar)
     sol = sel.solution
     timings["chosen_level"] = sol.timings
+    box = stage("box sensitivity", "box_sensitivity", box_sensitivity, scene, anat, sel.coarsest_voxels, sel.coarsest)
     zero_mask = np.isin(anat.labels, [lid for lid, m in scene.materials.items() if m.role in ("rigid", "outside")])
     tf = stage("truth fields", "truth_fields", truth_fields, sol.mesh.nodes, sol.mesh.tets, sol.u, grid,
                zero_mask=zero_mask)
@@ -101,6 +104,10 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
 
     stats = case_stats(sol, anat, dice, sel.report, scene.materials)
     stats["truth_self_score"] = self_score
+    stats["box_sensitivity"] = box
+    stats["truth_uncertainty_mm"], stats["truth_uncertainty_parts_mm"] = truth_uncertainty(
+        self_score, sel.report, box, self_score)
+    stats["discretization_estimate_kind"] = estimate_kind(sel.report)
     stats["truth_field_timings"] = tf.timings
     timings["total"] = time.perf_counter() - t_all
     stats["timings"] = timings

@@ -241,6 +241,9 @@ class MeshSettings(_Model):
     subvoxel_margin_mm: float | None = Field(4.0, ge=0.0)
     select_level: bool = True                   # False: use levels[0] and skip the estimate
     min_organ_dice: float = Field(0.95, ge=0.0, le=1.0)  # a shipped level resolves prostate, bladder, rectum
+    # mechanical box: the image ROI grown by this on every side (coarse cells, nearest ROI label), faces fixed;
+    # 64 mm: 32 mm more changes pelvis-quick s0 exp1/exp2 region means by <= 0.021 mm (exp2 bladder wall)
+    box_margin_mm: float = Field(64.0, ge=0.0)
 
     @field_validator("coarse_voxels")
     @classmethod

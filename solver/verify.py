@@ -10,6 +10,7 @@ Checks (each reports name, passed, figures):
    reproduced at interior nodes to round-off, and K times each rigid-body mode vanishes.
 3./4. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
    that module exists; otherwise they are reported as not available and count as failed.
+5./6. ``discretization_estimate`` and ``box_sensitivity`` (solver/verify_truth.py).
 """
 from __future__ import annotations
 
@@ -207,6 +208,8 @@ def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = 
     checks = [lame_check(quick), patch_check()]
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
+        from solver.verify_truth import truth_checks  # the truth's error bar (solver/verify_truth.py)
+        checks += truth_checks(quick)
     return checks
 
 

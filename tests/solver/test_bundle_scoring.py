@@ -5,7 +5,7 @@ import h5py
 import numpy as np
 import pytest
 
-from solver.bundle import BundleError, BundleReader, CaseBundle, export_public_nifti, read_bundle, write_bundle
+from solver.bundle import FORMAT_VERSION, BundleError, BundleReader, CaseBundle, export_public_nifti, read_bundle, write_bundle
 from solver.fields import norm
 from solver.grid import Grid
 from solver.scoring import CaseTruth, score_field, truth_self_score
@@ -45,7 +45,7 @@ def test_bundle_round_trip(tmp_path):
     np.testing.assert_array_equal(back.forward, case.forward)
     np.testing.assert_array_equal(back.valid, case.valid)
     with h5py.File(p) as f:
-        assert f.attrs["format_version"] == 1 and f.attrs["case_id"] == "affine-1"
+        assert f.attrs["format_version"] == FORMAT_VERSION and f.attrs["case_id"] == "affine-1"
         assert json.loads(f.attrs["stats"]) == {"dof": 3}
         assert f["truth/forward"].dtype == np.float32 and f["reference/labels"].dtype == np.uint8
     assert not list(tmp_path.glob("test/*.tmp"))

@@ -227,7 +227,8 @@ def test_ladder_strain_grows_linearly_and_is_flagged():
     for s in (1.0, 2.0):
         sol = solve_level(sc, anat, 2.0, load=sc.load.model_copy(update={"scale": s}))
         m = sol.mesh
-        out[s] = (volume_percentile(element_strain(m.nodes, m.tets, sol.u), m.nodes, m.tets),
+        roi = m.tets[m.in_roi]                       # the image ROI, not the mechanical box's padding
+        out[s] = (volume_percentile(element_strain(m.nodes, roi, sol.u), m.nodes, roi),
                   float(np.linalg.norm(sol.u[m.sets["prostate"]], axis=1).mean()))
     assert out[2.0][0] == pytest.approx(2.0 * out[1.0][0], rel=1e-3)
     assert out[2.0][1] == pytest.approx(2.0 * out[1.0][1], rel=1e-3)

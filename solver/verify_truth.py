@@ -1,0 +1,95 @@
+"""``physreg verify`` checks of the truth's error bar, on one case per experiment type (s0 exp1, s0 exp2).
+
+- ``discretization_estimate``: the shipped level's per-region estimate (solver/levels.py, uniform
+  levels) against a one-level-finer uniform solve. Per scored region, the ratio of the actual mean
+  difference |u_k - u_k+1| to the estimate must lie in [0.5, 2] (an exact estimate at rate p gives
+  1 - 2^-p, 0.5 to 0.75). Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full:
+  pelvis-v1 (2 mm voxels, shipped 2 mm, finer 1 mm).
+- ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
+  side, at the shipped level and at the coarsest level (the one a build measures per case); passes
+  if the shipped level's is within the discretization tolerance in every region.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+from solver.verify import Check
+
+log = logging.getLogger(__name__)
+
+RATIO_RANGE = (0.5, 2.0)
+CASES = ("exp1", "exp2")
+
+
+def _case(quick: bool, tag: str):
+    from solver.anatomy import build_anatomy
+    from solver.suites import suite_scenes
+    suite = "pelvis-quick" if quick else "pelvis-v1"
+    scene = {s.case_id: s for s in suite_scenes(suite)}[f"{suite}-s0-{tag}"]
+    return scene, build_anatomy(scene)
+
+
+def estimate_against_finer(scene, anat) -> dict:
+    """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
+    from solver.levels import elastic_mask, field_difference, sample_solution, solve_level, solve_with_level_selection
+    t0 = time.perf_counter()
+    sel = solve_with_level_selection(scene, anat)
+    rep = sel.report
+    h = rep["chosen_fine_voxels"]
+    est = next(e for e in rep["levels"] if e["fine_voxels"] == h)["region_estimates_mm"]
+    shipped = sample_solution(sel.solution, anat.grid)
+    uniform = scene.model_copy(update={"mesh": scene.mesh.model_copy(update={"subvoxel_margin_mm": None})})
+    finer_sol = solve_level(uniform, anat, h / 2.0)
+    finer = sample_solution(finer_sol, anat.grid)
+    diff = field_difference(shipped, finer, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
+    ratio = {r: diff[r]["mean"] / est[r] for r in est if r in diff and est[r] > 0}
+    lo, hi = RATIO_RANGE
+    return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
+            "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
+            "estimate_mm": est, "kind": rep.get("kind"), "actual_difference_mm": {r: diff[r]["mean"] for r in est
+                                                                                   if r in diff},
+            "ratio": ratio, "ratio_range": list(RATIO_RANGE),
+            "passed": bool(ratio) and all(lo <= v <= hi for v in ratio.values()),
+            "time_s": time.perf_counter() - t0, "_selection": sel, "_shipped": shipped}
+
+
+def box_at_levels(scene, anat, sel, shipped) -> dict:
+    """Box sensitivity (region means, mm) at the shipped and at the coarsest level."""
+    from solver.uncertainty import box_sensitivity
+    t0 = time.perf_counter()
+    h = sel.report["chosen_fine_voxels"]
+    at_shipped = box_sensitivity(scene, anat, h, shipped)
+    at_coarse = box_sensitivity(scene, anat, sel.coarsest_voxels, sel.coarsest)
+    tol = scene.discretization_tol_mm
+    mean = {k: {r: v["mean"] for r, v in b["regions"].items()} for k, b in (("shipped", at_shipped),
+                                                                               ("coarsest", at_coarse))}
+    return {"case_id": scene.case_id, "box_margin_mm": at_shipped["box_margin_mm"], "growth_mm": at_shipped["growth_mm"],
+            "shipped_fine_voxels": h, "coarsest_fine_voxels": sel.coarsest_voxels,
+            "shipped_mm": mean["shipped"], "coarsest_mm": mean["coarsest"], "tolerance_mm": tol,
+            "passed": all(v <= tol for v in mean["shipped"].values()), "time_s": time.perf_counter() - t0}
+
+
+def truth_checks(quick: bool) -> list[Check]:
+    """The two checks above over one case per experiment type."""
+    est_rows, box_rows = [], []
+    try:
+        for tag in CASES:
+            scene, anat = _case(quick, tag)
+            row = estimate_against_finer(scene, anat)
+            sel, shipped = row.pop("_selection"), row.pop("_shipped")
+            est_rows.append(row)
+            box_rows.append(box_at_levels(scene, anat, sel, shipped))
+            log.info("%s: estimate ratio %s; box %s", scene.case_id,
+                     {r: round(v, 2) for r, v in row["ratio"].items()},
+                     {r: round(v, 4) for r, v in box_rows[-1]["shipped_mm"].items()})
+    except Exception as exc:  # a crash is a failed check, reported
+        log.exception("truth checks failed")
+        err = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
+        return [Check("discretization_estimate", False, err), Check("box_sensitivity", False, err)]
+    ratios = [v for r in est_rows for v in r["ratio"].values()]
+    boxes = [v for r in box_rows for v in r["shipped_mm"].values()]
+    return [Check("discretization_estimate", all(r["passed"] for r in est_rows),
+                  {"min_ratio": min(ratios), "max_ratio": max(ratios), "cases": est_rows}),
+            Check("box_sensitivity", all(r["passed"] for r in box_rows),
+                  {"max_shipped_mm": max(boxes), "cases": box_rows})]
