@@ -3,7 +3,8 @@
 - ``discretization_estimate``: the shipped level's per-region estimate (solver/levels.py, uniform
   levels) against a one-level-finer uniform solve. Per scored region, the ratio of the actual mean
   difference |u_k - u_k+1| to the estimate must lie in [0.5, 2] (an exact estimate at rate p gives
-  1 - 2^-p, 0.5 to 0.75). Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full:
+  1 - 2^-p, 0.5 to 0.75). Also reported: ``error_ratio``, the shipped level's error as the finer
+  solve sees it (Richardson, solver/levels.py) over the estimate. Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full:
   pelvis-v1 (2 mm voxels, shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
   side, at the shipped level and at the coarsest level (the one a build measures per case); passes
@@ -32,7 +33,8 @@ def _case(quick: bool, tag: str):
 
 def estimate_against_finer(scene, anat) -> dict:
     """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
-    from solver.levels import elastic_mask, field_difference, sample_solution, solve_level, solve_with_level_selection
+    from solver.levels import (elastic_mask, field_difference, level_estimates, sample_solution, solve_level,
+                               solve_with_level_selection)
     t0 = time.perf_counter()
     sel = solve_with_level_selection(scene, anat)
     rep = sel.report
@@ -44,12 +46,17 @@ def estimate_against_finer(scene, anat) -> dict:
     finer = sample_solution(finer_sol, anat.grid)
     diff = field_difference(shipped, finer, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
     ratio = {r: diff[r]["mean"] / est[r] for r in est if r in diff and est[r] > 0}
+    # the error of the shipped level as the finer solve sees it (Richardson with the observed rate)
+    k = [e["fine_voxels"] for e in rep["levels"]].index(h)
+    diffs = [e["difference_to_next"] for e in rep["levels"][:k]] + [diff]
+    seen = level_estimates(diffs, [False] * (k + 2), k)["regions"]
     lo, hi = RATIO_RANGE
     return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
             "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
             "estimate_mm": est, "kind": rep.get("kind"), "actual_difference_mm": {r: diff[r]["mean"] for r in est
                                                                                    if r in diff},
-            "ratio": ratio, "ratio_range": list(RATIO_RANGE),
+            "ratio": ratio, "ratio_range": list(RATIO_RANGE), "richardson_with_finer_mm": seen,
+            "error_ratio": {r: seen[r] / est[r] for r in ratio if r in seen},
             "passed": bool(ratio) and all(lo <= v <= hi for v in ratio.values()),
             "time_s": time.perf_counter() - t0, "_selection": sel, "_shipped": shipped}
 

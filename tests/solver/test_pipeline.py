@@ -16,8 +16,12 @@ from solver.suites import build_suite, suite_scenes
 GRID = GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0))
 
 
+BOX = 16.0  # one coarse cell of mechanical box beyond the ROI keeps these cases fast (suites use the default)
+
+
 def _scene(**kw):
-    base = dict(case_id="tiny-exp1", suite="tiny", grid=GRID, mesh=MeshSettings(coarse_voxels=4, levels=[2.0, 1.0]))
+    base = dict(case_id="tiny-exp1", suite="tiny", grid=GRID,
+                mesh=MeshSettings(coarse_voxels=4, levels=[2.0, 1.0], box_margin_mm=BOX))
     base.update(kw)
     return Scene(**base)
 
@@ -31,7 +35,7 @@ def surface_case(tmp_path_factory):
 @pytest.fixture(scope="module")
 def pressure_case(tmp_path_factory):
     sc = _scene(case_id="tiny-exp2", load={"kind": "pressure", "bladder_pressure_kPa": -0.3},
-                mesh=MeshSettings(coarse_voxels=4, levels=[1.0]))
+                mesh=MeshSettings(coarse_voxels=4, levels=[1.0], box_margin_mm=BOX))
     return sc, build_case(sc, tmp_path_factory.mktemp("cases"), progress=False)
 
 
@@ -163,7 +167,7 @@ def test_equilibrium_with_an_independent_assembly(which, request):
 
 
 def test_imported_anatomy_gives_the_same_case(tmp_path):
-    sc = _scene(case_id="tiny-imp", mesh=MeshSettings(coarse_voxels=4, levels=[1.0]))
+    sc = _scene(case_id="tiny-imp", mesh=MeshSettings(coarse_voxels=4, levels=[1.0], box_margin_mm=BOX))
     anat = build_anatomy(sc)
     lp, ip = export_anatomy(anat, tmp_path)
     d = sc.resolved()
@@ -221,7 +225,7 @@ def test_ladder_strain_grows_linearly_and_is_flagged():
     """The same mesh under x1 and x2: strain and prostate motion double; x2 leaves the linear regime."""
     from solver.casestats import LINEAR_STRAIN_LIMIT, element_strain, volume_percentile
     from solver.levels import solve_level
-    sc = _scene(mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False))
+    sc = _scene(mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False, box_margin_mm=BOX))
     anat = build_anatomy(sc)
     out = {}
     for s in (1.0, 2.0):
@@ -233,3 +237,19 @@ def test_ladder_strain_grows_linearly_and_is_flagged():
     assert out[2.0][0] == pytest.approx(2.0 * out[1.0][0], rel=1e-3)
     assert out[2.0][1] == pytest.approx(2.0 * out[1.0][1], rel=1e-3)
     assert out[1.0][0] <= LINEAR_STRAIN_LIMIT < out[2.0][0]
+
+
+def test_truth_uncertainty_per_scored_region(surface_case):
+    """Every scored region gets the largest of discretization, box and interpolation-floor terms."""
+    _, path = surface_case
+    s = BundleReader(path).stats
+    u, parts, self_score = s["truth_uncertainty_mm"], s["truth_uncertainty_parts_mm"], s["truth_self_score"]
+    assert set(u) == set(self_score) and "prostate" in u
+    chosen = next(lv for lv in s["discretization"]["levels"]
+                  if lv["fine_voxels"] == s["discretization"]["chosen_fine_voxels"])
+    for r, v in u.items():
+        assert v == pytest.approx(max(x for x in parts[r].values() if x is not None))
+        assert v >= self_score[r]["p95"] and v >= s["box_sensitivity"]["regions"][r]["mean"]
+        assert v >= chosen["region_estimates_mm"][r]
+    assert s["discretization_estimate_kind"].startswith("uniform refinement")
+    assert s["box_sensitivity"]["growth_mm"] == 32.0 and s["mesh"]["box_margin_mm"] == BOX
