@@ -227,9 +227,13 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     sets["roi_boundary"] = np.unique(bf[beyond < 0])
     rigid_ids = [lid for lid in range(256) if role[lid] == "rigid"]
     sets["bone"] = np.unique(bf[np.isin(beyond, rigid_ids)])
+    # organ surfaces (where loads go) only inside the image ROI: an organ cut by the ROI face continues
+    # into the box padding as an unloaded tube
+    node_roi = np.all((p_idx[used] > -0.5 - 1e-9) & (p_idx[used] < np.asarray(grid.size) - 0.5 + 1e-9), axis=1)
     for organ, lumen in (("bladder", L.BLADDER_LUMEN), ("rectum", L.RECTUM_LUMEN)):
         wall_id = L.BLADDER if organ == "bladder" else L.RECTUM
         sel = (beyond == lumen) & (mat_all[owner[kf]] == wall_id)
+        sel &= node_roi[bf].all(axis=1)
         faces[f"{organ}_lumen"] = bf[sel].astype(np.int32)   # normal points into the lumen
         sets[f"{organ}_lumen_side"] = np.unique(bf[sel])
         # outer surface: nodes shared by a wall tet and a kept tet of another label
@@ -237,7 +241,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
         on_wall[tets[material == wall_id].ravel()] = True
         on_other = np.zeros(nodes.shape[0], bool)
         on_other[tets[material != wall_id].ravel()] = True
-        sets[f"{organ}_outer"] = np.nonzero(on_wall & on_other)[0]
+        sets[f"{organ}_outer"] = np.nonzero(on_wall & on_other & node_roi)[0]
     on_prost = np.zeros(nodes.shape[0], bool)
     on_prost[tets[material == L.PROSTATE].ravel()] = True
     sets["prostate"] = np.nonzero(on_prost)[0]

@@ -62,8 +62,8 @@ def test_mesh_materials_and_sets(case):
     idx = anat.grid.physical_to_index(m.nodes)
     pt = idx[m.tets]
     c = np.rint(pt.mean(axis=1))
-    inside_one = np.all(np.abs(pt - c[:, None, :]) <= 0.5 + 1e-9, axis=(1, 2))
-    assert inside_one.mean() > 0.5
+    inside_one = np.all(np.abs(pt - c[:, None, :]) <= 0.5 + 1e-9, axis=(1, 2)) & m.in_roi  # not the box padding
+    assert inside_one[m.in_roi].mean() > 0.5
     ci = c[inside_one].astype(int)
     assert np.array_equal(m.material[inside_one], anat.labels[ci[:, 2], ci[:, 1], ci[:, 0]])
     # node sets
