@@ -5,7 +5,8 @@ import h5py
 import numpy as np
 import pytest
 
-from solver.bundle import FORMAT_VERSION, BundleError, BundleReader, CaseBundle, export_public_nifti, read_bundle, write_bundle
+from solver.bundle import (FORMAT_VERSION, BundleError, BundleReader, CaseBundle, export_public_nifti, read_bundle,
+                           write_bundle)
 from solver.fields import norm
 from solver.grid import Grid
 from solver.scoring import CaseTruth, score_field, truth_self_score
@@ -61,6 +62,10 @@ def test_bundle_rejects_wrong_shapes_and_versions(tmp_path):
     with h5py.File(p, "a") as f:
         f.attrs["format_version"] = 99
     with pytest.raises(BundleError, match="format_version 99"):
+        BundleReader(p)
+    with h5py.File(p, "a") as f:
+        f.attrs["format_version"] = FORMAT_VERSION - 1      # an older bundle: refused, with the way out
+    with pytest.raises(BundleError, match="rebuild it"):
         BundleReader(p)
 
 
