@@ -8,7 +8,8 @@ from the two differences around it clamped to [1, 2] (a difference x2 when no ra
 or, for the finest solved level, the last difference extrapolated the same way. Only uniform levels
 (every interface refined) are solved: a local (prostate-only) sub-voxel level misses the error
 carried in from the coarse surroundings (an audit found a 1 mm uniform re-solve 2.2x further
-from the shipped field than the local estimate said), so it is skipped and reported. The coarsest level whose worst region estimate is within
+from the shipped field than the local estimate said), so it is skipped and reported. The coarsest
+level whose worst region estimate is within
 ``scene.discretization_tol_mm`` and whose mesh materials agree with the voxel labels (organ
 Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the finest is shipped and the report's
 ``warning`` says so. The report records every level's region estimates and the kind of each.

@@ -12,6 +12,12 @@ keeps the tets in a few similarity classes, so quality does not degrade with dep
 
 Bones (role ``rigid``), lumens (``lumen``) and ``outside`` tets are removed: bones are
 zero-displacement boundaries, lumens hollow cavities (free or pressurised walls).
+
+The mechanical box is the grid's box grown by ``box_margin_mm`` on every side, in whole coarse
+cells that are never refined and take the nearest ROI label (the anatomy at the ROI faces
+continues outward); its faces (``sets["roi_boundary"]``) are fixed. Organ surface sets and lumen
+faces, where loads go, are kept inside the image ROI only. ``PelvisMesh.in_roi`` marks the tets
+of the image ROI, over which strain statistics are taken.
 """
 from __future__ import annotations
 
@@ -90,6 +96,11 @@ def interface_voxels(cls: np.ndarray) -> np.ndarray:
     return out
 
 
+def box_margin(settings, box_margin_mm: float | None = None) -> float:
+    """The mechanical box's margin beyond the image ROI (mm): the argument, else ``settings.box_margin_mm``."""
+    return float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0))
+
+
 def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
                box_margin_mm: float | None = None):
     """Graded Kuhn mesh of the mechanical box in index space: (p (N,3), t (M,4), rounds).
@@ -101,7 +112,7 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
 
     c = int(settings.coarse_voxels)
     axes, roi_hi = [], []
-    margin_mm = float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0))
+    margin_mm = box_margin(settings, box_margin_mm)
     for n, s in zip(grid.size, grid.spacing):
         ncell = int(np.ceil(n / c))
         pad = int(np.ceil(margin_mm / (c * float(s)) - 1e-9))  # whole coarse cells beyond the image ROI
@@ -250,7 +261,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     info = {"fine_voxels": float(fine_voxels), "coarse_voxels": int(settings.coarse_voxels),
             "refine_rounds": rounds, "n_nodes": int(nodes.shape[0]), "n_tets": int(tets.shape[0]),
             "n_tets_box": int(M), "dropped_unanchored_tets": dropped,
-            "box_margin_mm": float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0)),
+            "box_margin_mm": box_margin(settings, box_margin_mm),
             "box_mm": [p_phys.min(axis=0).tolist(), p_phys.max(axis=0).tolist()],
             "h_fine_mm": float(fine_voxels * min(grid.spacing)),
             "tets_per_label": {L.PELVIS_LABELS.get(int(k), str(k)): int((material == k).sum())

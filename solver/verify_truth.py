@@ -4,7 +4,8 @@
   levels) against a one-level-finer uniform solve. Per scored region, the ratio of the actual mean
   difference |u_k - u_k+1| to the estimate must lie in [0.5, 2] (an exact estimate at rate p gives
   1 - 2^-p, 0.5 to 0.75). Also reported: ``error_ratio``, the shipped level's error as the finer
-  solve sees it (Richardson, solver/levels.py) over the estimate. Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full:
+  solve sees it (Richardson, solver/levels.py) over the estimate. Quick mode: pelvis-quick (4 mm
+  voxels, shipped 4 mm, finer 2 mm); full:
   pelvis-v1 (2 mm voxels, shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
   side, at the shipped level and at the coarsest level (the one a build measures per case); passes
@@ -71,7 +72,8 @@ def box_at_levels(scene, anat, sel, shipped) -> dict:
     tol = scene.discretization_tol_mm
     mean = {k: {r: v["mean"] for r, v in b["regions"].items()} for k, b in (("shipped", at_shipped),
                                                                                ("coarsest", at_coarse))}
-    return {"case_id": scene.case_id, "box_margin_mm": at_shipped["box_margin_mm"], "growth_mm": at_shipped["growth_mm"],
+    return {"case_id": scene.case_id, "box_margin_mm": at_shipped["box_margin_mm"],
+            "growth_mm": at_shipped["growth_mm"],
             "shipped_fine_voxels": h, "coarsest_fine_voxels": sel.coarsest_voxels,
             "shipped_mm": mean["shipped"], "coarsest_mm": mean["coarsest"], "tolerance_mm": tol,
             "passed": all(v <= tol for v in mean["shipped"].values()), "time_s": time.perf_counter() - t0}
