@@ -145,31 +145,41 @@ def observed_rate(d_coarse: float | None, d_fine: float) -> tuple[float, float |
     return float(np.clip(obs, MIN_RATE, MAX_RATE)), obs
 
 
-def _region_estimate(d, ok: list[int], k: int) -> tuple[float, str] | None:
-    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j."""
+def _rate(prev: float | None, dj: float, trusted: bool) -> tuple[float, float | None, str]:
+    """(rate used, rate observed, how): the observed rate clamped, or MIN_RATE when it is not trusted."""
+    p, obs = observed_rate(prev, dj)
+    if obs is None:
+        return p, obs, "assumed"
+    if not trusted:
+        return MIN_RATE, obs, f"observed {obs:.2f}, not trusted: a level coarser than a voxel"
+    return p, obs, f"observed {obs:.2f}"
+
+
+def _region_estimate(d, ok: list[int], k: int, trusted) -> tuple[float, str] | None:
+    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j,
+    ``trusted(j)`` whether the rate from differences j-1 and j may be used."""
     if k in ok and d(k) is not None:
-        prev = d(k - 1) if (k - 1) in ok else None
-        p, obs = observed_rate(prev, d(k))
-        e = d(k) * 2.0 ** p / (2.0 ** p - 1.0)
-        kind = f"richardson (rate {p:.2f}, observed {obs:.2f})" if obs is not None else "difference x2 (rate 1)"
         j = k
+        prev = d(k - 1) if (k - 1) in ok else None
+        p, obs, how = _rate(prev, d(k), trusted(k))
+        e = d(k) * 2.0 ** p / (2.0 ** p - 1.0)
+        kind = f"richardson (rate {p:.2f}, {how})" if obs is not None else "difference x2 (rate 1)"
     else:
         below = [j for j in ok if j < k and d(j) is not None]
         if not below:
             return None
         j = below[-1]
         prev = d(j - 1) if (j - 1) in ok else None
-        p, obs = observed_rate(prev, d(j))
+        p, obs, how = _rate(prev, d(j), trusted(j))
         # extrapolate level j+1's error, then carry it to k (levels j+1..k did not refine this region)
         e = d(j) / (2.0 ** p - 1.0)
-        kind = (f"extrapolated from levels {j}-{j + 1} (0-based; rate {p:.2f}" +
-                (f", observed {obs:.2f})" if obs is not None else ", assumed)"))
+        kind = f"extrapolated from levels {j}-{j + 1} (0-based; rate {p:.2f}, {how})"
     if obs is not None and obs < 0:  # differences grow: no rate to trust, take the larger one x2
         e, kind = 2.0 * max(prev, d(j)), f"not converging (observed rate {obs:.2f}): larger difference x2"
     return float(e), kind
 
 
-def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
+def level_estimates(diffs: list[dict], local: list[bool], k: int, coarse: list[bool] | None = None) -> dict:
     """Estimated error of level k per scored region, from the differences between levels.
 
     ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is a
@@ -180,7 +190,10 @@ def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
     - the finest solved level: e_k = d_k-1 / (2^p - 1)  ("extrapolated").
     Only comparisons of two uniform levels count: a local (prostate-only) level does not see the error
     carried in from the coarse surroundings, so for every region, the prostate included, a local
-    level keeps the extrapolation of the last uniform pair.
+    level keeps the extrapolation of the last uniform pair. ``coarse[j]`` says level j is coarser than
+    a voxel: its tets sample the labels, so the geometry changes with the level, and a rate observed
+    with it is not trusted (the pessimistic rate 1 is used; on pelvis-v1 s0 exp1 the rectum showed
+    1.75 on 8/4/2 mm and 0.35 on 4/2/1 mm).
     """
     out = {"regions": {}, "kind": {}}
     names = {r for dj in diffs for r, v in dj.items() if isinstance(v, dict)}
@@ -189,7 +202,7 @@ def level_estimates(diffs: list[dict], local: list[bool], k: int) -> dict:
             return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
         # only comparisons of two uniform levels speak: a local level leaves the surroundings' error
         ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
-        est = _region_estimate(d, ok, k)
+        est = _region_estimate(d, ok, k, lambda j: coarse is None or j < 1 or not coarse[j - 1])
         if est is not None:
             out["regions"][r], out["kind"][r] = est
     if out["regions"]:
@@ -213,10 +226,10 @@ def organ_dice_ok(dice: dict, floor: float) -> bool:
     return all((dice.get(o) or 0.0) >= floor for o in SCORED_REGIONS if o in dice)
 
 
-def _first_eligible(diffs, local, dices, tol, floor) -> int | None:
+def _first_eligible(diffs, local, coarse, dices, tol, floor) -> int | None:
     """The coarsest solved level whose estimate is within ``tol`` with organ Dice ok."""
     for j in range(len(dices)):
-        est = level_estimates(diffs, local, j)
+        est = level_estimates(diffs, local, j, coarse)
         if est["estimate_mm"] is not None and est["estimate_mm"] <= tol and organ_dice_ok(dices[j], floor):
             return j
     return None
@@ -239,6 +252,7 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
                       warning="no discretization estimate (a single mesh level)")
         return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
     local = [False] * len(levels)
+    coarse = [h > 1.0 for h in levels]
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []
     elastic = elastic_mask(anat.labels, scene.materials)
@@ -254,13 +268,13 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
         diffs.append(field_difference(fields[k - 1], fields[k], anat.labels, elastic, anat.labels_table))
         if k > 1:
             fields[k - 1] = None  # the coarsest stays for the box sensitivity
-        chosen = _first_eligible(diffs, local[: k + 1], dices, tol, floor)
+        chosen = _first_eligible(diffs, local[: k + 1], coarse, dices, tol, floor)
         if chosen is not None:
             break
     last = len(sols) - 1
     chosen = last if chosen is None else chosen
     for j in range(last + 1):
-        est = level_estimates(diffs, local[: last + 1], j)
+        est = level_estimates(diffs, local[: last + 1], j, coarse)
         entry = {"fine_voxels": levels[j], "n_dof": 3 * sols[j].mesh.n_nodes,
                  "local_refinement": local[j], "estimate_mm": est["estimate_mm"],
                  "region_estimates_mm": est["regions"], "kind": est["kind"],

@@ -64,3 +64,15 @@ def test_growing_differences_give_no_optimistic_estimate():
     last = level_estimates(_diffs([{"prostate": 0.05}, {"prostate": 0.08}]), [False] * 3, 2)
     # the finest level: not extrapolated with a clamped rate (0.08 / (2 - 1) = 0.08 would be optimistic)
     assert last["regions"]["prostate"] == pytest.approx(0.16) and "not converging" in last["kind"]["prostate"]
+
+
+def test_a_rate_observed_with_a_level_coarser_than_a_voxel_is_not_trusted():
+    d = _diffs([{"rectum": 0.3}, {"rectum": 0.075}])                     # observed rate 2
+    trusted = level_estimates(d, [False] * 3, 2)
+    assert trusted["regions"]["rectum"] == pytest.approx(0.075 / 3)
+    coarse = level_estimates(d, [False] * 3, 2, coarse=[True, False, False])
+    assert coarse["regions"]["rectum"] == pytest.approx(0.075)           # the pessimistic rate 1
+    assert "not trusted" in coarse["kind"]["rectum"]
+    # differences that grow are never extrapolated, trusted or not
+    grow = level_estimates(_diffs([{"rectum": 0.05}, {"rectum": 0.08}]), [False] * 3, 2, coarse=[True] * 3)
+    assert grow["regions"]["rectum"] == pytest.approx(0.16)
