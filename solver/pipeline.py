@@ -146,6 +146,7 @@ def summary(path: Path, stats: dict) -> dict:
             "estimated_discretization_error_mm": stats["estimated_discretization_error_mm"],
             "discretization_estimate": {k: stats["discretization"].get(k) for k in
                                         ("estimate_region", "kind_worst", "chosen_fine_voxels", "met")},
+            "truth_uncertainty_mm": stats.get("truth_uncertainty_mm"),
             "min_det_jacobian": stats["min_det_jacobian"], "max_principal_strain": stats["max_principal_strain"],
             "truth_self_score_domain": stats["truth_self_score"].get("domain"), "warnings": stats["warnings"]}
 
