@@ -12,6 +12,12 @@ keeps the tets in a few similarity classes, so quality does not degrade with dep
 
 Bones (role ``rigid``), lumens (``lumen``) and ``outside`` tets are removed: bones are
 zero-displacement boundaries, lumens hollow cavities (free or pressurised walls).
+
+The mechanical box is the grid's box grown by ``box_margin_mm`` on every side, in whole coarse
+cells that are never refined and take the nearest ROI label (the anatomy at the ROI faces
+continues outward); its faces (``sets["roi_boundary"]``) are fixed. Organ surface sets and lumen
+faces, where loads go, are kept inside the image ROI only. ``PelvisMesh.in_roi`` marks the tets
+of the image ROI, over which strain statistics are taken.
 """
 from __future__ import annotations
 
@@ -40,6 +46,7 @@ class PelvisMesh:
     sets: dict[str, np.ndarray] = field(default_factory=dict)   # node index sets
     faces: dict[str, np.ndarray] = field(default_factory=dict)  # (F,3) oriented face sets
     info: dict = field(default_factory=dict)
+    in_roi: np.ndarray | None = None  # (M,) bool: tet centroid inside the image ROI (not the box padding)
 
     @property
     def n_nodes(self) -> int:
@@ -89,15 +96,29 @@ def interface_voxels(cls: np.ndarray) -> np.ndarray:
     return out
 
 
-def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float):
-    """Graded Kuhn mesh of the grid box in index space: (p (N,3), t (M,4), rounds)."""
+def box_margin(settings, box_margin_mm: float | None = None) -> float:
+    """The mechanical box's margin beyond the image ROI (mm): the argument, else ``settings.box_margin_mm``."""
+    return float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0))
+
+
+def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
+               box_margin_mm: float | None = None):
+    """Graded Kuhn mesh of the mechanical box in index space: (p (N,3), t (M,4), rounds).
+
+    The box is the grid's, grown by ``box_margin_mm`` (default ``settings.box_margin_mm``) on every
+    side in whole coarse cells; the padding is never refined and takes the nearest ROI label.
+    """
     from skfem import MeshTet
 
     c = int(settings.coarse_voxels)
-    axes = []
-    for n in grid.size:
+    axes, roi_hi = [], []
+    margin_mm = box_margin(settings, box_margin_mm)
+    for n, s in zip(grid.size, grid.spacing):
         ncell = int(np.ceil(n / c))
-        axes.append(-0.5 + c * np.arange(ncell + 1, dtype=np.float64))
+        pad = int(np.ceil(margin_mm / (c * float(s)) - 1e-9))  # whole coarse cells beyond the image ROI
+        axes.append(-0.5 + c * np.arange(-pad, ncell + pad + 1, dtype=np.float64))
+        roi_hi.append(-0.5 + c * ncell)
+    roi_hi = np.asarray(roi_hi)
     m = MeshTet.init_tensor(*axes)
     cls = material_classes(labels, materials)
     rigid = np.isin(labels, [lid for lid, mat in materials.items() if mat.role == "rigid"])
@@ -128,11 +149,15 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
             break
         above_floor = h > floor_h * 1.001
         cen = p[t].mean(axis=1)
+        # the padding beyond the image ROI keeps its coarse cells (refined only to keep the mesh conforming)
+        in_roi = np.all((cen > -0.5) & (cen < roi_hi), axis=1)
+        big &= in_roi
+        above_floor &= in_roi
         reach = SQRT3_2 * h + 0.5 + settings.band * h
         d_pr_c = _sample_nearest(d_pr, cen)
         near_if = _sample_nearest(d_if, cen) <= reach
         near_pr = d_pr_c <= reach + margin
-        near_bone = (h > bone_h * 1.001) & (_sample_nearest(d_bone, cen) <= reach)
+        near_bone = in_roi & (h > bone_h * 1.001) & (_sample_nearest(d_bone, cen) <= reach)
         near_sub = big & ~above_floor & (d_pr_c <= reach + sub_margin)
         marked = np.nonzero((above_floor & (near_if | near_pr)) | near_bone | near_sub)[0]
         if marked.size == 0:
@@ -145,10 +170,11 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
 _FACE_IDX = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for a positive tet
 
 
-def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float) -> PelvisMesh:
+def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
+               box_margin_mm: float | None = None) -> PelvisMesh:
     """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc)."""
     t0 = time.perf_counter()
-    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels)
+    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
     t_refine = time.perf_counter() - t0
     p_phys = grid.index_to_physical(p_idx)
     vol = _volumes(p_phys, t_all)
@@ -199,6 +225,8 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     new_id[used] = np.arange(used.sum())
     tets = new_id[t_all[keep]].astype(np.int32)
     material = mat_all[keep]
+    n_idx = np.asarray(grid.size, float)
+    in_roi = np.all((cen[keep] > -0.5) & (cen[keep] < n_idx - 0.5), axis=1)
     nodes = p_phys[used]
 
     # boundary faces of the kept mesh and what lies beyond them
@@ -210,9 +238,13 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     sets["roi_boundary"] = np.unique(bf[beyond < 0])
     rigid_ids = [lid for lid in range(256) if role[lid] == "rigid"]
     sets["bone"] = np.unique(bf[np.isin(beyond, rigid_ids)])
+    # organ surfaces (where loads go) only inside the image ROI: an organ cut by the ROI face continues
+    # into the box padding as an unloaded tube
+    node_roi = np.all((p_idx[used] > -0.5 - 1e-9) & (p_idx[used] < np.asarray(grid.size) - 0.5 + 1e-9), axis=1)
     for organ, lumen in (("bladder", L.BLADDER_LUMEN), ("rectum", L.RECTUM_LUMEN)):
         wall_id = L.BLADDER if organ == "bladder" else L.RECTUM
         sel = (beyond == lumen) & (mat_all[owner[kf]] == wall_id)
+        sel &= node_roi[bf].all(axis=1)
         faces[f"{organ}_lumen"] = bf[sel].astype(np.int32)   # normal points into the lumen
         sets[f"{organ}_lumen_side"] = np.unique(bf[sel])
         # outer surface: nodes shared by a wall tet and a kept tet of another label
@@ -220,7 +252,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
         on_wall[tets[material == wall_id].ravel()] = True
         on_other = np.zeros(nodes.shape[0], bool)
         on_other[tets[material != wall_id].ravel()] = True
-        sets[f"{organ}_outer"] = np.nonzero(on_wall & on_other)[0]
+        sets[f"{organ}_outer"] = np.nonzero(on_wall & on_other & node_roi)[0]
     on_prost = np.zeros(nodes.shape[0], bool)
     on_prost[tets[material == L.PROSTATE].ravel()] = True
     sets["prostate"] = np.nonzero(on_prost)[0]
@@ -229,6 +261,8 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     info = {"fine_voxels": float(fine_voxels), "coarse_voxels": int(settings.coarse_voxels),
             "refine_rounds": rounds, "n_nodes": int(nodes.shape[0]), "n_tets": int(tets.shape[0]),
             "n_tets_box": int(M), "dropped_unanchored_tets": dropped,
+            "box_margin_mm": box_margin(settings, box_margin_mm),
+            "box_mm": [p_phys.min(axis=0).tolist(), p_phys.max(axis=0).tolist()],
             "h_fine_mm": float(fine_voxels * min(grid.spacing)),
             "tets_per_label": {L.PELVIS_LABELS.get(int(k), str(k)): int((material == k).sum())
                                for k in np.unique(material)},
@@ -236,7 +270,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     log.info("mesh fine=%.3g vox: %d nodes, %d tets (%.2f s)", fine_voxels, nodes.shape[0], tets.shape[0],
              info["time_s"])
     return PelvisMesh(nodes=nodes, tets=tets, material=material, fine_voxels=float(fine_voxels),
-                      sets=sets, faces=faces, info=info)
+                      sets=sets, faces=faces, info=info, in_roi=in_roi)
 
 
 def mesh_label_dice(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, tet_index: np.ndarray | None = None) -> dict:

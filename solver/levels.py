@@ -1,0 +1,300 @@
+"""Mesh levels: solve one level, compare levels, estimate each level's error, pick the one to ship.
+
+The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only
+near the prostate, solver/mesh.py). Levels are solved coarse to fine; after each solve every
+solved level gets a per-region estimate of its mean error (domain and every labelled region;
+``level_estimates``): Richardson from its difference with the next level, with the rate observed
+from the two differences around it clamped to [1, 2] (a difference x2 when no rate is observed),
+or, for the finest solved level, the last difference extrapolated the same way. Only uniform levels
+(every interface refined) are solved: a local (prostate-only) sub-voxel level misses the error
+carried in from the coarse surroundings (an audit found a 1 mm uniform re-solve 2.2x further
+from the shipped field than the local estimate said), so it is skipped and reported. The coarsest
+level whose worst region estimate is within
+``scene.discretization_tol_mm`` and whose mesh materials agree with the voxel labels (organ
+Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the finest is shipped and the report's
+``warning`` says so. The report records every level's region estimates and the kind of each.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from solver import labels as L
+from solver.anatomy import AnatomyVolume
+from solver.grid import Grid
+from solver.loads import BoundaryConditions, boundary_conditions
+from solver.mesh import PelvisMesh, build_mesh, mesh_label_dice
+
+SCORED_REGIONS = ("prostate", "bladder", "rectum")
+MIN_RATE = 1.0               # staircase geometry: first order; used when no rate can be observed
+MAX_RATE = 2.0               # P1 in L2 at best: observed rates are clamped to [MIN_RATE, MAX_RATE]
+
+
+@dataclass
+class Solution:
+    """One solved mesh level: mesh, boundary conditions, nodal displacement u (N,3) mm."""
+    mesh: PelvisMesh
+    bc: BoundaryConditions
+    u: np.ndarray
+    solve: dict
+    timings: dict = field(default_factory=dict)
+
+
+@dataclass
+class SampledField:
+    """A P1 field at the voxel centres: u (Z,Y,X,3) mm, inside (Z,Y,X) bool, tet_index (Z,Y,X) (-1 outside)."""
+    u: np.ndarray
+    inside: np.ndarray
+    tet_index: np.ndarray
+
+
+@dataclass
+class LevelSelection:
+    """The shipped level's solution, the report of every level solved (JSON-ready dict), and the
+    coarsest level's fine size and sampled field (for the outer-box sensitivity, solver/uncertainty.py)."""
+    solution: Solution
+    report: dict
+    coarsest_voxels: float
+    coarsest: SampledField
+
+
+def lame_per_element(mesh: PelvisMesh, materials: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Lamé parameters (lambda, mu) per tet (M,) in kPa from the scene's materials."""
+    from solver.fem import lame_parameters
+    ids = np.unique(mesh.material)
+    pos = np.searchsorted(ids, mesh.material)  # one lookup per material, not per element
+    E = np.array([materials[int(m)].E_kPa for m in ids])[pos]
+    nu = np.array([materials[int(m)].nu for m in ids])[pos]
+    return lame_parameters(E, nu)
+
+
+def solve_level(scene, anat: AnatomyVolume, fine_voxels: float, target_labels=None, load=None,
+                target_surfaces=None, box_margin_mm: float | None = None) -> Solution:
+    """Mesh at one fine size (mechanical box grown by ``box_margin_mm``, default the scene's), assemble,
+    apply the (scaled) load, solve."""
+    from solver.fem import assemble_elasticity, solve_elasticity
+
+    t = {}
+    t0 = time.perf_counter()
+    mesh = build_mesh(anat.labels, anat.grid, scene.materials, scene.mesh, fine_voxels, box_margin_mm)
+    t["mesh"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lam, mu = lame_per_element(mesh, scene.materials)
+    K = assemble_elasticity(mesh.nodes, mesh.tets, lam, mu)
+    t["assemble"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bc = boundary_conditions(mesh, anat.labels, anat.grid, load or scene.load, target_labels, target_surfaces)
+    t["loads"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dofs, vals = bc.fixed_dofs()
+    u, info = solve_elasticity(K, bc.force, dofs, vals, scene.solver_settings(), nodes=mesh.nodes)
+    t["solve"] = time.perf_counter() - t0
+    return Solution(mesh=mesh, bc=bc, u=u, solve=info.to_dict(), timings=t)
+
+
+def sample_solution(sol: Solution, grid: Grid) -> SampledField:
+    """The solution's P1 field at the voxel centres of ``grid``."""
+    from solver.raster import interpolate_p1, locate_voxels
+    ti, bary = locate_voxels(sol.mesh.nodes, sol.mesh.tets, grid)
+    return SampledField(u=interpolate_p1(ti, bary, sol.mesh.tets, sol.u), inside=ti >= 0, tet_index=ti)
+
+
+def region_masks(labels: np.ndarray, inside: np.ndarray, labels_table: dict | None = None) -> dict[str, np.ndarray]:
+    """``domain`` (= ``inside``) and every labelled region within it, named as the scorer names them."""
+    table = L.PELVIS_LABELS if labels_table is None else labels_table
+    out = {"domain": inside}
+    for lid, name in sorted(table.items()):
+        m = inside & (labels == lid)
+        if m.any():
+            out[name] = m
+    return out
+
+
+def elastic_mask(labels: np.ndarray, materials: dict) -> np.ndarray:
+    """Voxels labelled with an elastic material (the scored tissue), (Z,Y,X) bool."""
+    return np.isin(labels, [lid for lid, m in materials.items() if m.role == "elastic"])
+
+
+def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, scored: np.ndarray | None = None,
+                     labels_table: dict | None = None) -> dict:
+    """Per-region mean / p95 / max of |a - b| (mm) on voxels inside both meshes (and ``scored``).
+
+    Regions are ``domain`` and each label present; ``criterion_mm`` is the worst region mean.
+    """
+    d = np.linalg.norm(a.u - b.u, axis=-1)
+    both = a.inside & b.inside if scored is None else a.inside & b.inside & scored
+    out = {}
+    for r, m in region_masks(labels, both, labels_table).items():
+        x = d[m]
+        out[r] = {"mean": float(x.mean()), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+    out["criterion_mm"] = max(v["mean"] for k, v in out.items() if isinstance(v, dict))
+    return out
+
+
+def observed_rate(d_coarse: float | None, d_fine: float) -> tuple[float, float | None]:
+    """Convergence rate from two successive differences, clamped to [MIN_RATE, MAX_RATE].
+
+    Returns (rate used, rate observed or None). Without a usable pair the rate is MIN_RATE,
+    the pessimistic end (first order, as a staircase geometry gives).
+    """
+    if d_coarse is None or not (d_coarse > 0 and d_fine > 0):
+        return MIN_RATE, None
+    obs = float(np.log2(d_coarse / d_fine))
+    return float(np.clip(obs, MIN_RATE, MAX_RATE)), obs
+
+
+def _rate(prev: float | None, dj: float, trusted: bool) -> tuple[float, float | None, str]:
+    """(rate used, rate observed, how): the observed rate clamped, or MIN_RATE when it is not trusted."""
+    p, obs = observed_rate(prev, dj)
+    if obs is None:
+        return p, obs, "assumed"
+    if not trusted:
+        return MIN_RATE, obs, f"observed {obs:.2f}, not trusted: a level coarser than a voxel"
+    return p, obs, f"observed {obs:.2f}"
+
+
+def _region_estimate(d, ok: list[int], k: int, trusted) -> tuple[float, str] | None:
+    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j,
+    ``trusted(j)`` whether the rate from differences j-1 and j may be used."""
+    if k in ok and d(k) is not None:
+        j = k
+        prev = d(k - 1) if (k - 1) in ok else None
+        p, obs, how = _rate(prev, d(k), trusted(k))
+        e = d(k) * 2.0 ** p / (2.0 ** p - 1.0)
+        kind = f"richardson (rate {p:.2f}, {how})" if obs is not None else "difference x2 (rate 1)"
+    else:
+        below = [j for j in ok if j < k and d(j) is not None]
+        if not below:
+            return None
+        j = below[-1]
+        prev = d(j - 1) if (j - 1) in ok else None
+        p, obs, how = _rate(prev, d(j), trusted(j))
+        # extrapolate level j+1's error, then carry it to k (levels j+1..k did not refine this region)
+        e = d(j) / (2.0 ** p - 1.0)
+        kind = f"extrapolated from levels {j}-{j + 1} (0-based; rate {p:.2f}, {how})"
+    if obs is not None and obs < 0:  # differences grow: no rate to trust, take the larger one x2
+        e, kind = 2.0 * max(prev, d(j)), f"not converging (observed rate {obs:.2f}): larger difference x2"
+    return float(e), kind
+
+
+def level_estimates(diffs: list[dict], local: list[bool], k: int, coarse: list[bool] | None = None) -> dict:
+    """Estimated error of level k per scored region, from the differences between levels.
+
+    ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is a
+    sub-voxel level refined only near the prostate. With the rate p (observed from the two
+    differences around level k, clamped to [1, 2]; 1 with one difference):
+    - a level with a finer solve: e_k = d_k 2^p / (2^p - 1)  ("richardson"; "difference x2" at p = 1
+      without a rate), since e_k = d_k + e_k+1 and e_k+1 = e_k / 2^p;
+    - the finest solved level: e_k = d_k-1 / (2^p - 1)  ("extrapolated").
+    Only comparisons of two uniform levels count: a local (prostate-only) level does not see the error
+    carried in from the coarse surroundings, so for every region, the prostate included, a local
+    level keeps the extrapolation of the last uniform pair. ``coarse[j]`` says level j is coarser than
+    a voxel: its tets sample the labels, so the geometry changes with the level, and a rate observed
+    with it is not trusted (the pessimistic rate 1 is used; on pelvis-v1 s0 exp1 the rectum showed
+    1.75 on 8/4/2 mm and 0.35 on 4/2/1 mm).
+    """
+    out = {"regions": {}, "kind": {}}
+    names = {r for dj in diffs for r, v in dj.items() if isinstance(v, dict)}
+    for r in ["domain"] + sorted(names - {"domain"}):
+        def d(j):
+            return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
+        # only comparisons of two uniform levels speak: a local level leaves the surroundings' error
+        ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
+        est = _region_estimate(d, ok, k, lambda j: coarse is None or j < 1 or not coarse[j - 1])
+        if est is not None:
+            out["regions"][r], out["kind"][r] = est
+    if out["regions"]:
+        worst = max(out["regions"], key=out["regions"].get)
+        out["estimate_mm"] = out["regions"][worst]
+        out["worst_region"] = worst
+    else:
+        out["estimate_mm"] = None
+    return out
+
+
+def uniform_levels(scene) -> list[float]:
+    """The scene's levels that refine every interface (a sub-voxel level with a margin is local)."""
+    local = scene.mesh.subvoxel_margin_mm is not None
+    out = [h for h in scene.mesh.levels if not (local and h < 1.0)]
+    return out or [scene.mesh.levels[0]]
+
+
+def organ_dice_ok(dice: dict, floor: float) -> bool:
+    """True if every scored organ present in ``dice`` reaches ``floor``."""
+    return all((dice.get(o) or 0.0) >= floor for o in SCORED_REGIONS if o in dice)
+
+
+def _first_eligible(diffs, local, coarse, dices, tol, floor) -> int | None:
+    """The coarsest solved level whose estimate is within ``tol`` with organ Dice ok."""
+    for j in range(len(dices)):
+        est = level_estimates(diffs, local, j, coarse)
+        if est["estimate_mm"] is not None and est["estimate_mm"] <= tol and organ_dice_ok(dices[j], floor):
+            return j
+    return None
+
+
+def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, load=None,
+                               progress=None) -> LevelSelection:
+    """Solve levels coarse to fine until one is eligible (estimate <= tol, organ Dice ok); ship the coarsest."""
+    tol = scene.discretization_tol_mm
+    report = {"tolerance_mm": tol, "levels": [],
+              "criterion": "max over the scored regions of the estimated mean |u_k - u| (mm), uniform levels"}
+    levels = uniform_levels(scene)
+    skipped = [h for h in scene.mesh.levels if h not in levels]
+    if skipped:
+        report["skipped_local_levels"] = skipped
+    if not scene.mesh.select_level or len(levels) == 1:
+        sol = solve_level(scene, anat, levels[0], target_labels, load)
+        report["levels"].append({"fine_voxels": levels[0], "n_dof": 3 * sol.mesh.n_nodes, "estimate_mm": None})
+        report.update(chosen_fine_voxels=levels[0], estimate_mm=None, met=None, kind=None,
+                      warning="no discretization estimate (a single mesh level)")
+        return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
+    local = [False] * len(levels)
+    coarse = [h > 1.0 for h in levels]
+    floor = scene.mesh.min_organ_dice
+    sols, fields, dices, diffs = [], [], [], []
+    elastic = elastic_mask(anat.labels, scene.materials)
+    chosen = None
+    for k, h in enumerate(levels):
+        sols.append(solve_level(scene, anat, h, target_labels, load))
+        fields.append(sample_solution(sols[-1], anat.grid))
+        dices.append(mesh_label_dice(sols[-1].mesh, anat.labels, anat.grid, tet_index=fields[-1].tet_index))
+        if progress is not None:
+            progress.set_postfix_str(f"level {h:g} vox: {3 * sols[-1].mesh.n_nodes} dof")
+        if k == 0:
+            continue
+        diffs.append(field_difference(fields[k - 1], fields[k], anat.labels, elastic, anat.labels_table))
+        if k > 1:
+            fields[k - 1] = None  # the coarsest stays for the box sensitivity
+        chosen = _first_eligible(diffs, local[: k + 1], coarse, dices, tol, floor)
+        if chosen is not None:
+            break
+    last = len(sols) - 1
+    chosen = last if chosen is None else chosen
+    for j in range(last + 1):
+        est = level_estimates(diffs, local[: last + 1], j, coarse)
+        entry = {"fine_voxels": levels[j], "n_dof": 3 * sols[j].mesh.n_nodes,
+                 "local_refinement": local[j], "estimate_mm": est["estimate_mm"],
+                 "region_estimates_mm": est["regions"], "kind": est["kind"],
+                 "organ_dice": dices[j], "dice_ok": organ_dice_ok(dices[j], floor)}
+        if j < len(diffs):
+            entry["difference_to_next"] = diffs[j]
+        report["levels"].append(entry)
+    _summarize(report, levels, chosen, tol)
+    return LevelSelection(sols[chosen], report, levels[0], fields[0])
+
+
+def _summarize(report: dict, levels: list[float], chosen: int, tol: float) -> None:
+    """The chosen level's figures and, if it misses the tolerance, a warning (in place)."""
+    ch = report["levels"][chosen]
+    est = ch["estimate_mm"]
+    report.update(chosen_fine_voxels=levels[chosen], estimate_mm=est, met=bool(est is not None and est <= tol),
+                  estimate_region=max(ch["region_estimates_mm"], key=ch["region_estimates_mm"].get),
+                  kind=ch["kind"])
+    report["kind_worst"] = ch["kind"][report["estimate_region"]]
+    if not report["met"]:
+        report["warning"] = (f"no mesh level meets the discretization tolerance {tol} mm; shipped "
+                             f"{levels[chosen]:g} voxels with an estimated error of {est:.3g} mm "
+                             f"({report['estimate_region']}: {report['kind_worst']})")
