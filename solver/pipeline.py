@@ -353,9 +353,9 @@ def simulate(scene, progress: bool = True):
     t0 = time.perf_counter()
     rng = np.random.default_rng([int(scene.seed), 4242])
     im = scene.image
-    ref_img = (anat.image + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng)).astype(np.float32)
+    ref_img = (anat.image + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng, im.noise_nps, im.noise_cutoff)).astype(np.float32)
     def_img = (warp_image(anat.image, tf.inverse, grid)
-               + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng)).astype(np.float32)
+               + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng, im.noise_nps, im.noise_cutoff)).astype(np.float32)
     def_lab = warp_labels(anat.labels, tf.inverse, grid)
     timings["images"] = time.perf_counter() - t0
     bar.update()

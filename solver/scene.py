@@ -129,10 +129,26 @@ class ShapeParams(_Model):
     variation: float = Field(0.12, ge=0.0, le=0.4)     # relative per-seed jitter of sizes / positions
 
 
+class Filling(_Model):
+    """Bladder and rectum filling on one day (solver/anatomy/organs.py); the rest of the patient is fixed.
+
+    ``rectum_distension_mm`` grows the rectal radius over a smooth bump centred
+    ``rectum_distension_center_mm`` above the prostate centre (the posterior wall stays on the
+    mesorectal fat, so the anterior wall moves anteriorly by twice the radius change).
+    """
+    bladder_volume_ml: float = Field(150.0, ge=20.0, le=700.0)
+    rectum_distension_mm: float = Field(0.0, ge=-5.0, le=15.0)
+    rectum_distension_center_mm: float = Field(5.0, ge=-40.0, le=80.0)
+    rectum_distension_length_mm: float = Field(60.0, gt=10.0, le=200.0)
+    rectum_gas: float = Field(0.2, ge=0.0, le=1.0)     # mean fraction of the lumen holding gas
+    content_seed: int = Field(0, ge=0)                 # pattern of gas and stool along the rectum
+
+
 class SyntheticAnatomy(_Model):
     kind: Literal["synthetic"] = "synthetic"
     seed: int = Field(0, ge=0)
     shape: ShapeParams = ShapeParams()
+    filling: Filling = Filling()
 
 
 class ImportedAnatomy(_Model):
@@ -144,12 +160,10 @@ class ImportedAnatomy(_Model):
     """
     kind: Literal["imported"] = "imported"
     labels_path: str
-    image_path: str
+    image_path: str | None = None   # None: a CT-like image is synthesised on the labels (scene.image)
     label_names: dict[int, str]
     roles: dict[str, list[str]] = Field(default_factory=lambda: {
-        "prostate": ["prostate"], "bladder": ["bladder"], "bladder_lumen": ["bladder_lumen"],
-        "rectum": ["rectum"], "rectum_lumen": ["rectum_lumen"], "bone": ["bone"], "fat": ["fat"],
-        "soft_tissue": ["soft_tissue"]})
+        name: [name] for name in L.PELVIS_LABELS.values() if name != "outside"})
     background_role: Literal["soft_tissue", "outside"] = "soft_tissue"
 
     @model_validator(mode="after")
@@ -180,17 +194,8 @@ class Material(_Model):
 
 
 def default_materials() -> dict[int, Material]:
-    return {
-        L.OUTSIDE: Material(name="outside", E_kPa=1.0, nu=0.35, role="outside"),
-        L.SOFT_TISSUE: Material(name="soft_tissue", E_kPa=1.0, nu=0.35),
-        L.FAT: Material(name="fat", E_kPa=1.0, nu=0.35),
-        L.PROSTATE: Material(name="prostate", E_kPa=40.0, nu=0.4),
-        L.BLADDER: Material(name="bladder", E_kPa=10.0, nu=0.4),
-        L.BLADDER_LUMEN: Material(name="bladder_lumen", E_kPa=1.0, nu=0.35, role="lumen"),
-        L.RECTUM: Material(name="rectum", E_kPa=10.0, nu=0.4),
-        L.RECTUM_LUMEN: Material(name="rectum_lumen", E_kPa=1.0, nu=0.35, role="lumen"),
-        L.BONE: Material(name="bone", E_kPa=1.0e7, nu=0.3, role="rigid"),
-    }
+    """Per-label materials from the tissue table ``solver.labels.TISSUES`` (sources there)."""
+    return {lid: Material(name=t.name, E_kPa=t.E_kPa, nu=t.nu, role=t.role) for lid, t in L.TISSUES.items()}
 
 
 # -------------------------------------------------------------------------- loads
@@ -221,7 +226,16 @@ class PressureLoad(_Model):
     scale: float = Field(1.0, ge=0.0)
 
 
-Load = Annotated[Union[SurfaceLoad, PressureLoad], Field(discriminator="kind")]
+class MatchLoad(_Model):
+    """Experiment 1 as the paper's section 3.1: bladder and rectum surfaces matched (closest point)
+    to a day-2 anatomy drawn by the anatomy generator itself at the filling ``day2``
+    (solver.anatomy.day2_anatomy; synthetic anatomies only)."""
+    kind: Literal["match"] = "match"
+    day2: Filling = Filling(bladder_volume_ml=260.0, rectum_distension_mm=4.0)
+    scale: float = Field(1.0, ge=0.0)
+
+
+Load = Annotated[Union[SurfaceLoad, PressureLoad, MatchLoad], Field(discriminator="kind")]
 
 
 # ------------------------------------------------------------------ mesh / image
@@ -264,25 +278,28 @@ class MeshSettings(_Model):
 
 
 def default_hu() -> dict[int, float]:
-    """CT numbers per canonical label (HU): typical values for pelvic CT."""
-    return {L.OUTSIDE: -1000.0, L.SOFT_TISSUE: 40.0, L.FAT: -100.0, L.PROSTATE: 45.0, L.BLADDER: 35.0,
-            L.BLADDER_LUMEN: 10.0, L.RECTUM: 38.0, L.RECTUM_LUMEN: 20.0, L.BONE: 700.0}
+    """CT numbers per canonical label (HU) from ``solver.labels.TISSUES``."""
+    return {lid: t.hu for lid, t in L.TISSUES.items()}
 
 
 def default_texture_gain() -> dict[int, float]:
-    return {L.BONE: 4.0, L.FAT: 1.5, L.BLADDER_LUMEN: 0.3, L.RECTUM_LUMEN: 2.0}
+    return {lid: t.texture_gain for lid, t in L.TISSUES.items() if t.texture_gain != 1.0}
 
 
 class ImageSettings(_Model):
     hu: dict[int, float] = Field(default_factory=default_hu)       # per label; rectal contents = rectum_lumen
     gas_hu: float = -800.0                                          # rectal gas
-    cortex_hu: float = 1100.0                                       # cortical rim of bone
+    cortex_hu: float = 1200.0                                       # cortical rim of bone
     cortex_mm: float = Field(2.0, ge=0.0)
+    trabecular_hu: float = Field(120.0, ge=0.0)   # amplitude of the marrow / trabecular pattern in bone
     texture_hu: float = Field(12.0, ge=0.0)        # smooth tissue texture that moves with the tissue
     texture_corr_mm: float = Field(3.0, ge=0.0)
     texture_gain: dict[int, float] = Field(default_factory=default_texture_gain)  # per label, 1 if absent
     noise_hu: float = Field(8.0, ge=0.0)           # acquisition noise, independent per image
-    noise_corr_mm: float = Field(0.0, ge=0.0)
+    noise_corr_mm: float = Field(0.0, ge=0.0)     # > 0: Gaussian-correlated noise (overrides noise_nps)
+    # "ramp": filtered-backprojection noise, in-plane NPS ~ |f| x Hann window (solver.imaging.ct_noise)
+    noise_nps: Literal["ramp", "white"] = "ramp"
+    noise_cutoff: float = Field(1.0, gt=0.0, le=1.0)  # Hann window cutoff, fraction of the in-plane Nyquist
 
 
 # -------------------------------------------------------------------------- scene
@@ -359,7 +376,7 @@ class Scene(_Model):
         if isinstance(scene.anatomy, ImportedAnatomy):
             a = scene.anatomy
             upd = {k: str((path.parent / getattr(a, k)).resolve()) for k in ("labels_path", "image_path")
-                   if not Path(getattr(a, k)).is_absolute()}
+                   if getattr(a, k) is not None and not Path(getattr(a, k)).is_absolute()}
             if upd:
                 scene = scene.model_copy(update={"anatomy": a.model_copy(update=upd)})
         if isinstance(scene.load, SurfaceLoad) and scene.load.target_labels_path \
