@@ -1,11 +1,12 @@
 """Physics experiments on pelvis cases, called by ``physreg verify``.
 
-- ``verification_experiment``: the paper's section 3.1 done synthetically. A "day 2"
-  anatomy is simulated from the smooth parametric bladder and rectum change (the default
-  surface load x2, so the prostate moves several mm; its strain is reported) on a finer mesh; the day-1
-  anatomy is then rebuilt with Dirichlet data on the bladder and rectum surfaces only,
-  matched (closest point) to the day-2 bladder and rectum surfaces, and the prostate surface
-  distance to day 2 is reported before and after, beside the paper's 0.44 -> 0.17 cm.
+- ``verification_experiment``: the paper's section 3.1 without the inverse crime. The "day 2"
+  anatomy is the same patient redrawn by the anatomy generator at another bladder and rectum
+  filling, its prostate placed by a rigid geometric rule (pushed by the rectal wall, turned about
+  its apex), not by the FEM; day 1 is simulated with Dirichlet data on the bladder and rectum
+  surfaces matched to day 2, and the prostate surface distance to its day-2 position is reported
+  before and after, beside the paper's 0.44 -> 0.17 cm.
+- ``anatomy_slices``: orthogonal slices of one synthetic pelvis and its prostate contrast.
 - ``pelvis_convergence``: field error of a pelvis case against the finest mesh level, as
   a function of DOF and time (the solver's own speed-against-accuracy chart).
 """
@@ -20,14 +21,15 @@ from scipy.spatial import cKDTree
 
 from . import labels as L
 from .anatomy import build_anatomy
-from .loads import ORGANS, dense_surface_points
-from .scene import GridSpec, MeshSettings, Scene, SurfaceLoad
+from .loads import dense_surface_points
+from .scene import GridSpec, MatchLoad, MeshSettings, Scene
 
 log = logging.getLogger(__name__)
 
 PAPER_BEFORE_CM = (0.44, 0.24)  # mean, std of the prostate surface distance (Lee et al. 2008, 3.1)
 PAPER_AFTER_CM = (0.17, 0.08)
-REQUIRED_REDUCTION = 0.40
+REQUIRED_REDUCTION = 0.50   # issue 6: the distance drops by at least half
+REQUIRED_BEFORE_MM = 4.0    # and starts at >= 4 mm (paper: 4.4 mm)
 
 
 def _grid(quick: bool) -> GridSpec:
@@ -46,74 +48,87 @@ def _dist_stats(d: np.ndarray) -> dict:
     return {"mean_mm": float(d.mean()), "std_mm": float(d.std()), "max_mm": float(d.max())}
 
 
-def verification_experiment(quick: bool = True, seed: int = 0, load_scale: float = 2.0,
-                            match_lumens: bool = True) -> dict:
-    """Paper 3.1: day 2 from the default smooth parametric load x ``load_scale`` on a finer mesh,
-    rebuilt from day 1 with Dirichlet data matched to the day-2 bladder and rectum surfaces.
+def _posed(pts: np.ndarray, pose: dict) -> np.ndarray:
+    R, t, piv = (np.asarray(pose[k], float) for k in ("R", "t_mm", "pivot_mm"))
+    return (pts - piv) @ R.T + piv + t
 
-    The whole region of interest at 2 mm (the pelvis-v1 grid, bladder dome included) in both modes;
-    quick simulates day 2 at 2 mm and rebuilds at 4 mm, full at 2 mm + 1 mm near the prostate and 2 mm.
+
+def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None = None) -> dict:
+    """Paper 3.1 without the inverse crime: the day-2 anatomy is the same patient redrawn by the anatomy
+    generator at another bladder and rectum filling (``MatchLoad.day2``), its prostate moved by a rigid
+    geometric rule (solver.anatomy.organs.day2_pose), never by the FEM. Day 1 is then simulated with the
+    bladder and rectum surfaces matched to day 2 (closest point, smoothed; solver.loads), and the
+    prostate surface distance to its day-2 position is reported before and after.
+
+    Passed if the distance before is >= 4 mm and drops by >= 50 % (paper: 4.4 -> 1.7 mm). The 2 mm
+    pelvis-v1 grid in both modes; the mesh is 4 mm at interfaces (quick) or 2 mm (full), linear model.
     """
-    from .pipeline import element_strain, solve_level, volume_percentile
+    from .anatomy import build_day2
+    from .anatomy.report import prostate_contrast
     from .fem import min_jacobian
+    from .loads import day2_load
+    from .pipeline import element_strain, solve_level, volume_percentile
 
     t0 = time.perf_counter()
-    # closest-point matching needs voxels well below the motion: 2 mm in both modes
-    grid_spec = _grid(False)
-    coarse = 8
-    load = SurfaceLoad(scale=load_scale)
-    scene = Scene(case_id="verification", suite="verify", grid=grid_spec,
-                  anatomy={"kind": "synthetic", "seed": seed}, load=load,
-                  mesh=MeshSettings(coarse_voxels=coarse, levels=[1.0], select_level=False))
+    load = day2_load(None, day2) if day2 is not None else MatchLoad()
+    scene = Scene(case_id="verification", suite="verify", grid=_grid(False), anatomy={"kind": "synthetic", "seed": seed},
+                  load=load, mesh=MeshSettings(coarse_voxels=8, levels=[1.0], select_level=False))
     anat = build_anatomy(scene)
+    d2 = build_day2(scene)
+    pose = d2.params["day2_prostate_pose"]
+    fine = 2.0 if quick else 1.0
+    sol = solve_level(scene, anat, fine, target_labels=d2.labels)
     grid = anat.grid
-    # day 2: parametric bladder filling and rectal distension on a finer mesh
-    day2_fine, rebuild_fine = (1.0, 2.0) if quick else (0.5, 1.0)
-    day2 = solve_level(scene, anat, day2_fine)
-    strain = element_strain(day2.mesh.nodes, day2.mesh.tets, day2.u)
-    day2_strain = {"p99": volume_percentile(strain, day2.mesh.nodes, day2.mesh.tets, 0.99),
-                   "max": float(strain.max()),
-                   "min_det_jacobian": float(min_jacobian(day2.mesh.nodes, day2.mesh.tets, day2.u).min())}
-    # day-2 "segmentation": the bladder and rectum surface meshes of day 2 (day-1 surfaces
-    # carried by the day-2 motion, 4 x 4 points per voxel face), as the paper matched
-    # surface meshes extracted from segmented CT
-    surfaces = {}
-    for organ, (wall, lumen) in ORGANS.items():
-        pairs = [(f"{organ}_outer", np.isin(anat.labels, (wall, lumen)))]
-        if match_lumens:
-            pairs.append((f"{organ}_lumen", anat.labels == lumen))
-        for key, region in pairs:
-            surfaces[key] = _displace_points(day2, dense_surface_points(region, grid))
-    # rebuild from day 1 with Dirichlet data on the bladder and rectum surfaces only
-    rebuilt = solve_level(scene, anat, rebuild_fine, load=SurfaceLoad(), target_surfaces=surfaces)
-    # prostate surface: day-1 surface points, their exact day-2 positions, and the rebuilt ones
-    # (day-2 surface sampled 8 x 8 per voxel face, so its sampling floor is ~0.05 voxel)
     prost = anat.labels == L.PROSTATE
     pts = dense_surface_points(prost, grid, sub=2)
-    true2 = _displace_points(day2, pts)
-    tree = cKDTree(_displace_points(day2, dense_surface_points(prost, grid, sub=8)))
-    before = tree.query(pts)[0]
-    after = tree.query(_displace_points(rebuilt, pts))[0]
+    # day-2 prostate surface: the day-1 surface under the generator's rigid pose (8 x 8 per face)
+    tree = cKDTree(_posed(dense_surface_points(prost, grid, sub=8), pose))
+    moved = _displace_points(sol, pts)
+    before, after = tree.query(pts)[0], tree.query(moved)[0]
     b, a = _dist_stats(before), _dist_stats(after)
     reduction = 1.0 - a["mean_mm"] / b["mean_mm"] if b["mean_mm"] > 0 else 0.0
+    detj = min_jacobian(sol.mesh.nodes, sol.mesh.tets, sol.u)
+    strain = element_strain(sol.mesh.nodes, sol.mesh.tets, sol.u)
     res = {
-        "name": "paper 3.1 verification (synthetic day 2)",
-        "quick": quick, "voxel_mm": float(grid.spacing[0]),
-        "day2_dof": 3 * day2.mesh.n_nodes, "rebuilt_dof": 3 * rebuilt.mesh.n_nodes,
-        "day2_h_mm": day2_fine * float(grid.spacing[0]), "rebuilt_h_mm": rebuild_fine * float(grid.spacing[0]),
-        "load": load.model_dump(), "day2_strain": day2_strain,
-        "day2_folded": bool(day2_strain["min_det_jacobian"] <= 0),
-        "prostate_true_motion_mm": _dist_stats(np.linalg.norm(true2 - pts, axis=1)),
-        "before": b, "after": a, "reduction": reduction, "required_reduction": REQUIRED_REDUCTION,
+        "name": "paper 3.1 verification (generator day 2, no inverse crime)",
+        "quick": quick, "voxel_mm": float(grid.spacing[0]), "h_mm": fine * float(grid.spacing[0]),
+        "dof": 3 * sol.mesh.n_nodes, "model": "linear", "load": load.model_dump(),
+        "day1_filling": scene.anatomy.filling.model_dump(), "day2_prostate_pose": pose,
+        "generator_prostate_motion_mm": _dist_stats(np.linalg.norm(_posed(pts, pose) - pts, axis=1)),
+        "fem_prostate_motion_mm": _dist_stats(np.linalg.norm(moved - pts, axis=1)),
+        "fem_point_error_mm": _dist_stats(np.linalg.norm(moved - _posed(pts, pose), axis=1)),
+        "before": b, "after": a, "reduction": reduction,
+        "required": {"before_mm": REQUIRED_BEFORE_MM, "reduction": REQUIRED_REDUCTION},
         "paper_cm": {"before": {"mean": PAPER_BEFORE_CM[0], "std": PAPER_BEFORE_CM[1]},
                      "after": {"mean": PAPER_AFTER_CM[0], "std": PAPER_AFTER_CM[1]}},
-        "matching": rebuilt.bc.info,
-        "passed": bool(reduction >= REQUIRED_REDUCTION),
+        "min_det_jacobian": float(detj.min()), "n_folded": int((detj <= 0).sum()),
+        "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, sol.mesh.tets, 0.99),
+        "matching": sol.bc.info, "anatomy_contrast": prostate_contrast(anat.labels, anat.image),
+        "folded": bool((detj <= 0).any()),
+        "warnings": ([f"linear model folds {int((detj <= 0).sum())} tets (min det F {float(detj.min()):.3f}); the "
+                      "large-deformation model is needed for this load"] if (detj <= 0).any() else []),
+        "passed": bool(b["mean_mm"] >= REQUIRED_BEFORE_MM and reduction >= REQUIRED_REDUCTION),
         "time_s": time.perf_counter() - t0,
     }
-    log.info("verification: prostate surface distance %.2f -> %.2f mm (paper 4.4 -> 1.7 mm), %s",
-             b["mean_mm"], a["mean_mm"], "passed" if res["passed"] else "FAILED")
+    log.info("verification: prostate surface distance %.2f -> %.2f mm (paper 4.4 -> 1.7 mm), min det F %.3f, %s",
+             b["mean_mm"], a["mean_mm"], res["min_det_jacobian"], "passed" if res["passed"] else "FAILED")
     return res
+
+
+def anatomy_slices(path: str | Path, seed: int = 0, quick: bool = True) -> dict:
+    """Axial / coronal / sagittal PNG of one synthetic pelvis with its acquisition noise, and the
+    prostate's contrast against its neighbour voxels (``physreg verify --plot``)."""
+    from .anatomy import acquisition_noise
+    from .anatomy.report import plot_slices, prostate_contrast
+
+    scene = Scene(case_id="slices", suite="verify", grid=_grid(quick), anatomy={"kind": "synthetic", "seed": seed})
+    anat = build_anatomy(scene)
+    im = scene.image
+    noisy = anat.image + acquisition_noise(anat.grid.shape, anat.grid, im.noise_hu, im.noise_corr_mm,
+                                           np.random.default_rng(seed), im.noise_nps, im.noise_cutoff)
+    out = plot_slices(anat, path, image=noisy, title=f"synthetic pelvis seed {seed}, {anat.grid.spacing[0]:g} mm "
+                      f"voxels, {im.noise_nps} noise {im.noise_hu:g} HU (top: W400/L40; bottom: bone window, contours)")
+    return {"plot": str(out), "contrast": prostate_contrast(anat.labels, anat.image)}
 
 
 def pelvis_convergence(quick: bool = True, plot_path: str | Path | None = None, seed: int = 0) -> dict:

@@ -18,6 +18,11 @@ Materials (E in kPa, nu):
   which a scene can set per muscle label. With the current mesh policy (refine at every material
   jump) the literature value costs 2.5x the tets of pelvis-quick (308k against 123k at 1 voxel).
   Isotropic either way: fibre direction is not modelled.
+- rectoprostatic (Denonvilliers') fascia 10 / 0.4, the wall value: in the body a 1-2 mm dense
+  membrane through which the rectum pushes the prostate; here it fills the ``rectum_gap_mm`` the
+  mesh needs between the driven rectal wall and the free prostate. At the tissue value (1 kPa) a
+  5 mm layer is thousands of times more compliant than the membrane it stands for, and the linear
+  model crushes it (det F < 0) instead of moving the prostate.
 - bone: rigid (zero-displacement boundary, not meshed). Lumens (urine, rectal gas and stool):
   hollow, not meshed; their content only shows in the image.
 
@@ -48,6 +53,7 @@ GLUTEUS = 15
 PELVIC_FLOOR = 16    # urogenital diaphragm / external urethral and anal sphincters
 ILIOPSOAS = 17
 RECTUS_ABDOMINIS = 18
+RECTOPROSTATIC_FASCIA = 19  # Denonvilliers' fascia: the layer between prostate and rectum
 
 
 class Tissue(NamedTuple):
@@ -84,6 +90,7 @@ TISSUES: dict[int, Tissue] = {
     PELVIC_FLOOR: Tissue("pelvic_floor", "elastic", *_MUSCLE, 48.0, 0.8),
     ILIOPSOAS: Tissue("iliopsoas", "elastic", *_MUSCLE, 52.0, 0.8),
     RECTUS_ABDOMINIS: Tissue("rectus_abdominis", "elastic", *_MUSCLE, 52.0, 0.8),
+    RECTOPROSTATIC_FASCIA: Tissue("rectoprostatic_fascia", "elastic", *_WALL, 45.0, 0.8),
 }
 
 PELVIS_LABELS: dict[int, str] = {k: t.name for k, t in TISSUES.items()}

@@ -337,7 +337,8 @@ def simulate(scene, progress: bool = True):
 
     stage("mesh+solve")
     t0 = time.perf_counter()
-    sol, level_report = solve_with_level_selection(scene, anat, progress=bar)
+    from .loads import day2_targets
+    sol, level_report = solve_with_level_selection(scene, anat, target_labels=day2_targets(scene), progress=bar)
     timings["mesh_and_solve"] = time.perf_counter() - t0
     timings["chosen_level"] = sol.timings
     bar.update()

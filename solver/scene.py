@@ -231,7 +231,12 @@ class MatchLoad(_Model):
     to a day-2 anatomy drawn by the anatomy generator itself at the filling ``day2``
     (solver.anatomy.day2_anatomy; synthetic anatomies only)."""
     kind: Literal["match"] = "match"
-    day2: Filling = Filling(bladder_volume_ml=260.0, rectum_distension_mm=4.0)
+    day2: Filling = Filling(bladder_volume_ml=190.0, rectum_distension_mm=8.0)
+    # bladder nodes this close to the prostate stay free: the bladder neck slides with the prostate
+    # base, a tangential motion closest-point matching cannot see (it would pin the neck)
+    bladder_neck_free_mm: float = Field(10.0, ge=0.0)
+    # Gaussian smoothing of the matched offsets over each organ's surface nodes (0: raw closest points)
+    smooth_mm: float = Field(4.0, ge=0.0)
     scale: float = Field(1.0, ge=0.0)
 
 

@@ -271,6 +271,8 @@ def verify_command(args) -> int:
     passed = all(c.passed for c in checks)
     if plot:
         plot_lame(checks[0], plot)
+        from solver.experiments import anatomy_slices  # axial/coronal/sagittal anatomy view beside the charts
+        anatomy_slices(Path(plot).with_name(Path(plot).stem + "_anatomy.png"), quick=quick)
     if getattr(args, "json", False):
         obj = {"passed": passed, "quick": quick, "time_s": time.perf_counter() - t,
                "checks": [c.to_dict() for c in checks]}

@@ -22,7 +22,6 @@ from .bones import sacrum_front_y
 from .shapes import ellipsoid, rot_x, smooth_profile
 
 BASE_DESCENT_MM_PER_100ML = 1.5
-MESORECTUM_POST_MM = 14.0   # mesorectal fat behind the rectum
 RECTAL_TRANSMISSION = 0.8   # day-2 prostate: share of the anterior rectal-wall push it takes
 BLADDER_TRANSMISSION = 0.5  # share of the bladder-base descent the prostate base takes
 
@@ -36,6 +35,7 @@ class Patient:
     sacrum_y0: float
     rect_x0: float
     rect_amp_r: float       # ampulla radius at zero distension
+    rect_gap: float         # tissue between prostate and the undistended rectum (mm)
     bladder_y: float        # bladder centre offset (y) from the prostate centre at 150 mL
     bladder_x: float
     bladder_shape: np.ndarray  # LR : AP : SI aspect of the full bladder
@@ -59,8 +59,12 @@ def prostate_landmarks(pt: Patient) -> tuple[np.ndarray, np.ndarray]:
     return pt.pc - pt.pa[2] * axis, pt.pc + pt.pa[2] * axis
 
 
-def bladder_outer(x: np.ndarray, pt: Patient, filling, gap_mm: float, wall_mm: float) -> tuple[np.ndarray, dict]:
-    """Outer bladder mask for a urine volume (mL) and its realised geometry."""
+def bladder_outer(x: np.ndarray, pt: Patient, filling, gap_mm: float, wall_mm: float,
+                  neck_shift_y: float = 0.0) -> tuple[np.ndarray, dict]:
+    """Outer bladder mask for a urine volume (mL) and its realised geometry.
+
+    ``neck_shift_y``: AP shift of the bladder neck with the prostate base (day 2); the bladder follows
+    it fully at its base and by 30 % at its dome (a sheared ellipsoid)."""
     v_out = filling.bladder_volume_ml * 1000.0 * (1.0 + 3.0 * wall_mm / 30.0)  # lumen + wall, ~30 mm radius
     fill = np.clip(filling.bladder_volume_ml / 300.0, 0.2, 1.5)
     aspect = pt.bladder_shape * np.array([1.0, 1.0, 0.65 + 0.35 * fill])      # an emptier bladder is flatter
@@ -72,9 +76,12 @@ def bladder_outer(x: np.ndarray, pt: Patient, filling, gap_mm: float, wall_mm: f
     post = pt.pc[1] + pt.bladder_y + 28.0                    # posterior wall limit (on the seminal vesicles)
     c = np.array([pt.bladder_x, post - a[1], z_neck + 0.85 * a[2]])
     d = x - c
+    h = np.clip((x[..., 2] - z_neck) / (1.85 * a[2]), 0.0, 1.0)
+    d[..., 1] -= neck_shift_y * (1.0 - 0.7 * h)
     zs = np.where(d[..., 2] < 0, a[2] * 0.85, a[2])          # flattened base
     m = (d[..., 0] / a[0]) ** 2 + (d[..., 1] / a[1]) ** 2 + (d[..., 2] / zs) ** 2 <= 1.0
-    return m, {"centre_mm": c.tolist(), "semi_axes_mm": a.tolist(), "base_descent_mm": descent}
+    return m, {"centre_mm": c.tolist(), "semi_axes_mm": a.tolist(), "base_descent_mm": descent,
+               "neck_shift_y_mm": float(neck_shift_y)}
 
 
 def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -87,9 +94,11 @@ def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np
     bump = np.exp(-0.5 * ((z - (pt.pc[2] + filling.rectum_distension_center_mm))
                           / (0.5 * filling.rectum_distension_length_mm)) ** 2)
     r = np.maximum(r0 + filling.rectum_distension_mm * bump * canal, 3.0)
-    # posterior wall on the mesorectum in front of the sacrum; the canal turns down and back
-    y_post_rect = sacrum_front_y(z, pt.sacrum_y0) - MESORECTUM_POST_MM
-    y_post_canal = (sacrum_front_y(np.asarray(z_ar), pt.sacrum_y0) - MESORECTUM_POST_MM
+    # posterior wall on the mesorectum, following the sacral curve; at the prostate the empty (day-1
+    # nominal) rectum's anterior wall lies ``gap_mm`` behind the prostate; the canal turns down and back
+    y_ref = pt.pc[1] + pt.pa[1] + pt.rect_gap + 1.8 * pt.rect_amp_r
+    y_post_rect = y_ref + sacrum_front_y(z, pt.sacrum_y0) - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0)
+    y_post_canal = (y_ref + sacrum_front_y(np.asarray(z_ar), pt.sacrum_y0) - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0)
                     - 0.9 * pt.rect_amp_r + 7.0 + 0.7 * (z_ar - z))
     y_post = canal * y_post_rect + (1.0 - canal) * np.maximum(y_post_canal, y_post_rect - 10.0)
     yc = y_post - 0.9 * r

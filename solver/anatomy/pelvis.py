@@ -29,6 +29,7 @@ def draw_patient(seed: int, shape) -> tuple[Patient, np.random.Generator]:
     pc = rng.uniform(-2.0, 2.0, 3) * var / 0.12
     pt = Patient(pc=pc, pa=pa, tilt=float(rng.uniform(-15.0, 15.0)), sacrum_y0=0.0,
                  rect_x0=float(rng.uniform(-4, 4)), rect_amp_r=float(jitter(rng, shape.rectum_radius_mm, var)),
+                 rect_gap=float(shape.rectum_gap_mm),
                  bladder_y=float(rng.uniform(-4, 4)), bladder_x=float(rng.uniform(-3, 3)),
                  bladder_shape=jitter(rng, (1.3, 1.0, 1.0), var))
     return pt, rng
@@ -48,7 +49,11 @@ def synthetic_pelvis(grid: Grid, seed: int, shape, image=None, filling=None, pro
     pt.sacrum_y0 = lm["sacrum_y0_mm"]
     apex, base = prostate_landmarks(pt)
     prost = prostate_points(x, pt, prostate_pose)
-    blad, binfo = bladder_outer(x, pt, filling, shape.bladder_gap_mm, shape.bladder_wall_mm)
+    neck = 0.0
+    if prostate_pose is not None:   # the bladder neck sits on the prostate base and follows its AP shift
+        R, t, piv = prostate_pose
+        neck = float((R @ (base - piv) + piv + t - base)[1])
+    blad, binfo = bladder_outer(x, pt, filling, shape.bladder_gap_mm, shape.bladder_wall_mm, neck)
     rect, centre = rectum_outer(x, pt, filling)
     d_prost = edt_outside(prost, sp)
     d_bone = edt_outside(bone, sp)
@@ -68,6 +73,9 @@ def synthetic_pelvis(grid: Grid, seed: int, shape, image=None, filling=None, pro
     paint_fat(lab, x, ~organs, marks, rng, d_prost, float(sp.min()), smooth_vox)
     paint_muscles(lab, x, ~organs & ~np.isin(lab, (L.FAT,)), marks)
     lab[bone] = L.BONE
+    # Denonvilliers' fascia: the tissue between prostate and rectum (within the gap, behind the prostate)
+    behind = (x[..., 1] > pt.pc[1]) & (d_prost <= shape.rectum_gap_mm + 2.5) & (edt_outside(rect, sp) <= shape.rectum_gap_mm + 2.5)
+    lab[behind & ~organs] = L.RECTOPROSTATIC_FASCIA
     lab[prost] = L.PROSTATE
     lab[blad] = L.BLADDER
     lab[b_lumen] = L.BLADDER_LUMEN

@@ -79,12 +79,13 @@ def paint_fat(lab: np.ndarray, x: np.ndarray, free: np.ndarray, lm: dict, rng, d
     open_ &= lab == L.SOFT_TISSUE
     # mesorectum: inside the mesorectal fascia (centre behind the rectum), above the levator sling
     xc, yc, r = lm["rect_centre"]
-    meso = ((x[..., 0] - xc) / (1.15 * r + 9.0)) ** 2 + ((y - yc - 6.0) / (0.9 * r + 12.0)) ** 2 <= 1.0
+    meso = ((x[..., 0] - xc) / (1.15 * r + 9.0)) ** 2 + ((y - yc - 7.0) / (0.9 * r + 8.0)) ** 2 <= 1.0
     meso &= (z > lm["z_ar"]) & (d_prost > 3.0)
     lab[open_ & meso] = L.MESORECTAL_FAT
     open_ &= lab == L.SOFT_TISSUE
     # ischiorectal fossa: lateral to / below the levator, medial to the obturator internus
-    fossa = below_funnel & (np.abs(x[..., 0]) < 55.0) & (y > sym[1] + 12.0) & (z < pc[2] + 20.0)
+    fossa = below_funnel & (np.abs(x[..., 0]) < 55.0) & (np.abs(x[..., 0]) > 0.8 * pa[0]) & (y > pc[1] - 5.0) \
+        & (z < pc[2] + 20.0)
     lab[open_ & fossa] = L.ISCHIORECTAL_FAT
     open_ &= lab == L.SOFT_TISSUE
     # extraperitoneal pelvic fat with vessels and bowel as soft tissue, away from the prostate
