@@ -2,7 +2,7 @@
 
 HU per label (scene.image.hu, from solver.labels.TISSUES), a smooth tissue texture that moves
 with the tissue (Gaussian-filtered noise, ``texture_corr_mm``, gain per label), bone as a cortex
-(``cortex_mm`` deep, ``cortex_hu``) around trabecular marrow (a fine thresholded pattern of
+(``cortex_mm`` deep, ``cortex_hu``; the outer voxel layer at its partial volume on coarser grids) around trabecular marrow (a fine thresholded pattern of
 ``trabecular_hu``), the rectal lumen as gas (given mask, ``gas_hu``) or stool (a mottled mixture of
 -120 to +60 HU with small gas bubbles), and a slight blur (partial volume, 0.5 voxel).
 Acquisition noise is added per image by the pipeline (solver.imaging.ct_noise), not here.
@@ -49,11 +49,14 @@ def ct_image(labels: np.ndarray, grid: Grid, rng: np.random.Generator, image, ga
     if bone.any():
         depth = edt_inside(bone, sp)
         trab = smooth_noise(rng, labels.shape, 0.8 / sp)
-        marrow = bone & (depth > image.cortex_mm)
-        img[marrow] += image.trabecular_hu * np.tanh(1.5 * trab[marrow])
+        img[bone] += image.trabecular_hu * np.tanh(1.5 * trab[bone])
         if image.cortex_mm > 0:
-            img[bone & (depth <= image.cortex_mm)] = image.cortex_hu
-            gain[bone & (depth <= image.cortex_mm)] = 3.0
+            # the cortex, or on voxels coarser than it the outer voxel layer at its partial volume
+            layer = max(image.cortex_mm, float(sp.min()))
+            w = min(1.0, image.cortex_mm / float(sp.min()))
+            rim = bone & (depth <= layer * 1.001)
+            img[rim] = w * image.cortex_hu + (1.0 - w) * img[rim]
+            gain[rim] = 3.0
     if image.texture_hu > 0:
         tex = smooth_noise(rng, labels.shape, image.texture_corr_mm / sp)
         img += image.texture_hu * gain * tex
