@@ -16,7 +16,7 @@ from .. import labels as L
 from ..grid import Grid
 from .bones import pelvic_bones
 from .organs import (Patient, bladder_outer, day2_pose, prostate_landmarks, prostate_points, rectal_gas,
-                     rectum_outer)
+                     rectum_geometry, rectum_outer)
 from .shapes import edt_inside, edt_outside, jitter
 from .tissues import paint_fat, paint_muscles
 
@@ -65,10 +65,12 @@ def synthetic_pelvis(grid: Grid, seed: int, shape, image=None, filling=None, pro
     lab = np.full(grid.shape, L.SOFT_TISSUE, dtype=np.uint8)
     organs = prost | blad | rect | bone
     z_ar = apex[2] - 10.0
-    xc, yc, r = centre
+    # muscles and fat compartments belong to the patient: drawn around the nominal (empty) rectum
+    nominal = rectum_geometry(x[..., 2], pt, Filling(rectum_distension_mm=0.0))
+    xc, yc, r = nominal
     k_ar = int(np.argmin(np.abs(x[..., 2].reshape(-1) - z_ar)))
     marks = {"pc": pt.pc, "pa": pt.pa, "sym": np.asarray(lm["symphysis_mm"]), "hip": np.asarray(lm["hip_centre_mm"]),
-             "apex": apex, "z_ar": z_ar, "y_ar": float(yc.reshape(-1)[k_ar]), "rect_centre": centre}
+             "apex": apex, "z_ar": z_ar, "y_ar": float(yc.reshape(-1)[k_ar]), "rect_centre": nominal}
     smooth_vox = 8.0 / sp
     paint_fat(lab, x, ~organs, marks, rng, d_prost, float(sp.min()), smooth_vox)
     paint_muscles(lab, x, ~organs & ~np.isin(lab, (L.FAT,)), marks)
