@@ -92,8 +92,9 @@ def test_imported_anatomy_has_no_generator_day2(tmp_path):
     from solver.anatomy import export_anatomy
     sc = _scene()
     lp, ip = export_anatomy(build_anatomy(sc), tmp_path)
-    imp = sc.model_copy(update={"anatomy": {"kind": "imported", "labels_path": str(lp), "image_path": str(ip),
-                                            "label_names": dict(L.PELVIS_LABELS)}})
-    imp = Scene.model_validate(imp.model_dump())
+    d = sc.model_dump(mode="json")
+    d["anatomy"] = {"kind": "imported", "labels_path": str(lp), "image_path": str(ip),
+                    "label_names": {str(k): v for k, v in L.PELVIS_LABELS.items()}}
+    imp = Scene.model_validate(d)
     with pytest.raises(ValueError, match="synthetic generator"):
         build_day2(imp)
