@@ -9,17 +9,11 @@ Coordinates are LPS mm: +x patient left, +y posterior, +z superior.
 
 Material defaults
 -----------------
-- prostate E = 40 kPa, nu = 0.4 and pelvic soft tissue / fat E = 1 kPa, nu = 0.35:
-  Lee, Lin & Foskey (MICCAI 2008), section 3 (prostate from Zhang et al., tissue tuned
-  in their verification).
-- bladder and rectal wall E = 10 kPa, nu = 0.4: an engineering default of this project,
-  not a measured value. It sits between the tissue and the prostate, at the order of
-  soft-tissue indentation moduli. Uniaxial tensile tests of bladder wall report much
-  higher, strain-dependent moduli (0.2-0.5 MPa), which a linear model at small strain
-  does not represent. Under the surface-driven load the walls carry Dirichlet data, so
-  their modulus barely matters there; under bladder pressure it sets the amplitude.
-- bone: rigid, fixed (zero-displacement boundary, not meshed). Lumens (urine, rectal gas
-  and contents): hollow, not meshed; the truth field inside them is a smooth fill.
+One table, ``solver.labels.TISSUES``, gives every label its role, E, nu, CT number and
+texture, with sources: prostate 40 kPa / 0.4 and pelvic tissue 1 kPa / 0.35 from Lee, Lin &
+Foskey (MICCAI 2008); fat compartments and (by default) muscles take the paper's tissue value;
+walls and the rectoprostatic fascia 10 kPa / 0.4 (engineering defaults); bone rigid; lumens
+hollow. ``default_materials``, ``default_hu`` and ``default_texture_gain`` read it.
 
 Load sign conventions
 ---------------------
