@@ -66,13 +66,13 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     from .anatomy import build_day2
     from .anatomy.report import prostate_contrast
     from .fem import min_jacobian
-    from .loads import day2_load
+    from .matching import day2_load
     from .pipeline import element_strain, solve_level, volume_percentile
 
     t0 = time.perf_counter()
     load = day2_load(None, day2) if day2 is not None else MatchLoad()
-    scene = Scene(case_id="verification", suite="verify", grid=_grid(False), anatomy={"kind": "synthetic", "seed": seed},
-                  load=load, mesh=MeshSettings(coarse_voxels=8, levels=[1.0], select_level=False))
+    scene = Scene(case_id="verification", suite="verify", grid=_grid(False),
+                  anatomy={"kind": "synthetic", "seed": seed}, load=load, mesh=MeshSettings(coarse_voxels=8, levels=[1.0], select_level=False))
     anat = build_anatomy(scene)
     d2 = build_day2(scene)
     pose = d2.params["day2_prostate_pose"]

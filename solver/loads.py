@@ -12,7 +12,7 @@
   face), so the staircase of both label maps cancels. Or matched to target surface point
   sets (surface meshes): each node goes to its closest target point.
 - ``match`` (experiment 1 as the paper's section 3.1): ``surface`` matching to the target label map
-  of a day-2 anatomy that the anatomy generator draws at another filling (``day2_load``,
+  of a day-2 anatomy that the anatomy generator draws at another filling (``solver.matching.day2_load``,
   ``day2_targets``); the pipeline passes that map as ``target_labels``.
 - ``pressure`` (experiment 2): bladder lumen pressure in kPa on the lumen faces,
   oriented so that p > 0 inflates the bladder (see scene.PressureLoad).
@@ -34,6 +34,7 @@ from scipy.spatial import cKDTree
 from . import labels as L
 from .fields import sample_field
 from .grid import Grid
+from .matching import day2_load, day2_targets, free_neck, smooth_offsets  # noqa: F401  (day2_*: public here too)
 from .mesh import PelvisMesh
 
 log = logging.getLogger(__name__)
@@ -237,7 +238,7 @@ def surface_displacements(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load
         else:
             matched, offsets = [], []
             if organ == "bladder":
-                outer, inner = (_free_neck(mesh, labels, grid, ids, getattr(load, "bladder_neck_free_mm", 0.0))
+                outer, inner = (free_neck(mesh, labels, grid, ids, getattr(load, "bladder_neck_free_mm", 0.0))
                                 for ids in (outer, inner))
             for ids, src, dst in ((outer, np.isin(labels, (wall, lumen)), np.isin(target_labels, (wall, lumen))),
                                   (inner, labels == lumen, target_labels == lumen)):
@@ -250,7 +251,7 @@ def surface_displacements(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load
                 offsets.append(closest_surface_point(x, dst, grid) - closest_surface_point(x, src, grid))
             sm = getattr(load, "smooth_mm", 0.0)
             if sm > 0 and matched:
-                offsets = _smooth_offsets(mesh.nodes, matched, offsets, sm)
+                offsets = smooth_offsets(mesh.nodes, matched, offsets, sm)
             nodes_all += matched
             vals_all += offsets
             info[organ] = _match_info("target", matched, offsets)
@@ -306,54 +307,3 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
     info["n_loaded_nodes"] = int(loaded.size)
     return BoundaryConditions(fixed_nodes=nodes.astype(np.int32), fixed_values=vals, force=force,
                               loaded_nodes=loaded, info=info)
-
-
-# ------------------------------------------------------------------ day 2 (paper section 3.1)
-def _smooth_offsets(nodes: np.ndarray, matched: list, offsets: list, sigma_mm: float) -> list:
-    """Gaussian average (``sigma_mm``, cut at 2.5 sigma) of one organ's matched offsets over its outer and
-    lumen nodes together, so the two sides of a wall and neighbouring nodes never cross."""
-    from scipy import sparse
-    ids = np.concatenate(matched)
-    off = np.concatenate(offsets)
-    pts = nodes[ids]
-    pairs = cKDTree(pts).query_pairs(2.5 * sigma_mm, output_type="ndarray")
-    i = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(len(ids))])
-    j = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(len(ids))])
-    w = np.exp(-0.5 * (np.linalg.norm(pts[i] - pts[j], axis=1) / sigma_mm) ** 2)
-    W = sparse.csr_matrix((w, (i, j)), shape=(len(ids),) * 2)
-    sm = (W @ off) / np.asarray(W.sum(axis=1))
-    cuts = np.cumsum([m.size for m in matched])[:-1]
-    return np.split(sm, cuts)
-
-
-def _free_neck(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, ids: np.ndarray, free_mm: float) -> np.ndarray:
-    """``ids`` without the nodes within ``free_mm`` of the prostate (the bladder neck follows it)."""
-    if free_mm <= 0 or ids.size == 0 or not (labels == L.PROSTATE).any():
-        return ids
-    sp = np.asarray(grid.spacing, float)[::-1]
-    dp = ndimage.distance_transform_edt(labels != L.PROSTATE, sampling=sp)
-    return ids[_sample_scalar(dp, grid, mesh.nodes[ids]) > free_mm]
-
-
-def day2_load(anatomy_params=None, filling_params=None, scale: float = 1.0):
-    """A ``MatchLoad``: bladder and rectum matched to the same patient redrawn at ``filling_params``.
-
-    ``anatomy_params`` (a scene.SyntheticAnatomy or its dict) is checked to be synthetic: the day-2
-    anatomy is drawn by the generator from the scene's own anatomy (seed, shape, day-1 filling), so
-    the load only carries the day-2 filling. ``filling_params``: scene.Filling fields (dict or model).
-    """
-    from .scene import Filling, MatchLoad, SyntheticAnatomy
-    if anatomy_params is not None:
-        a = anatomy_params if hasattr(anatomy_params, "kind") else SyntheticAnatomy.model_validate(anatomy_params)
-        if a.kind != "synthetic":
-            raise ValueError("day-2 anatomies are drawn by the synthetic generator only")
-    f = filling_params if isinstance(filling_params, Filling) else Filling.model_validate(filling_params or {})
-    return MatchLoad(day2=f, scale=scale)
-
-
-def day2_targets(scene) -> np.ndarray | None:
-    """The day-2 label map a ``match`` load is matched to (None for other loads)."""
-    if getattr(scene.load, "kind", None) != "match":
-        return None
-    from .anatomy import build_day2
-    return build_day2(scene).labels

@@ -49,7 +49,7 @@ from .grid import Grid
 
 log = logging.getLogger(__name__)
 
-SCENE_VERSION = 2  # 2: smooth parametric surface load, taller default ROI
+SCENE_VERSION = 3  # 2: smooth parametric surface load, taller default ROI; 3: anatomy v2 (tissue table, fillings, match load, ramp noise)
 
 Vec3 = tuple[float, float, float]
 

@@ -2,8 +2,8 @@
 
 HU per label (scene.image.hu, from solver.labels.TISSUES), a smooth tissue texture that moves
 with the tissue (Gaussian-filtered noise, ``texture_corr_mm``, gain per label), bone as a cortex
-(``cortex_mm`` deep, ``cortex_hu``; the outer voxel layer at its partial volume on coarser grids) around trabecular marrow (a fine thresholded pattern of
-``trabecular_hu``), the rectal lumen as gas (given mask, ``gas_hu``) or stool (a mottled mixture of
+(``cortex_mm`` deep, ``cortex_hu``; on coarser grids the outer voxel layer at its partial
+volume) around trabecular marrow (a fine pattern of amplitude ``trabecular_hu``), the rectal lumen as gas (given mask, ``gas_hu``) or stool (a mottled mixture of
 -120 to +60 HU with small gas bubbles), and a slight blur (partial volume, 0.5 voxel).
 Acquisition noise is added per image by the pipeline (solver.imaging.ct_noise), not here.
 """

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bones import sacrum_front_y
-from .shapes import ellipsoid, rot_x, smooth_profile
+from .shapes import rot_x, smooth_profile
 
 BASE_DESCENT_MM_PER_100ML = 1.5
 RECTAL_TRANSMISSION = 0.8   # day-2 prostate: share of the anterior rectal-wall push it takes
@@ -98,8 +98,8 @@ def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np
     # nominal) rectum's anterior wall lies ``gap_mm`` behind the prostate; the canal turns down and back
     y_ref = pt.pc[1] + pt.pa[1] + pt.rect_gap + 1.8 * pt.rect_amp_r
     y_post_rect = y_ref + sacrum_front_y(z, pt.sacrum_y0) - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0)
-    y_post_canal = (y_ref + sacrum_front_y(np.asarray(z_ar), pt.sacrum_y0) - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0)
-                    - 0.9 * pt.rect_amp_r + 7.0 + 0.7 * (z_ar - z))
+    y_post_canal = (y_ref + sacrum_front_y(np.asarray(z_ar), pt.sacrum_y0)
+                    - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0) - 0.9 * pt.rect_amp_r + 7.0 + 0.7 * (z_ar - z))
     y_post = canal * y_post_rect + (1.0 - canal) * np.maximum(y_post_canal, y_post_rect - 10.0)
     yc = y_post - 0.9 * r
     xc = pt.rect_x0 + 7.0 * np.clip((z - 45.0) / 40.0, 0.0, None)
@@ -139,8 +139,11 @@ def day2_pose(pt: Patient, day1, day2) -> tuple[np.ndarray, np.ndarray, np.ndarr
     _, y1, r1 = rectum_geometry(zs, pt, day1)
     _, y2, r2 = rectum_geometry(zs, pt, day2)
     ant = (y2 - 0.9 * r2) - (y1 - 0.9 * r1)          # change of the anterior-wall y (negative: anterior)
-    push = RECTAL_TRANSMISSION * np.minimum(ant, 0.0) + 0.3 * np.maximum(ant, 0.0)  # a rectum that empties lets it sag back less
-    desc = lambda f: float(np.clip(BASE_DESCENT_MM_PER_100ML * (f.bladder_volume_ml - 150.0) / 100.0, -4, 4))  # noqa: E731
+    # an emptying rectum lets the prostate sag back by less than it pushes
+    push = RECTAL_TRANSMISSION * np.minimum(ant, 0.0) + 0.3 * np.maximum(ant, 0.0)
+
+    def desc(f):
+        return float(np.clip(BASE_DESCENT_MM_PER_100ML * (f.bladder_volume_ml - 150.0) / 100.0, -4, 4))
     d_desc = BLADDER_TRANSMISSION * (desc(day2) - desc(day1))
     new_apex = apex + np.array([0.0, push[0], 0.0])
     new_base = base + np.array([0.0, push[1], -d_desc])

@@ -76,7 +76,8 @@ def synthetic_pelvis(grid: Grid, seed: int, shape, image=None, filling=None, pro
     paint_muscles(lab, x, ~organs & ~np.isin(lab, (L.FAT,)), marks)
     lab[bone] = L.BONE
     # Denonvilliers' fascia: the tissue between prostate and rectum (within the gap, behind the prostate)
-    behind = (x[..., 1] > pt.pc[1]) & (d_prost <= shape.rectum_gap_mm + 2.5) & (edt_outside(rect, sp) <= shape.rectum_gap_mm + 2.5)
+    reach = shape.rectum_gap_mm + 2.5
+    behind = (x[..., 1] > pt.pc[1]) & (d_prost <= reach) & (edt_outside(rect, sp) <= reach)
     lab[behind & ~organs] = L.RECTOPROSTATIC_FASCIA
     lab[prost] = L.PROSTATE
     lab[blad] = L.BLADDER

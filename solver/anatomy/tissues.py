@@ -55,7 +55,8 @@ def paint_muscles(lab: np.ndarray, x: np.ndarray, free: np.ndarray, lm: dict) ->
     lev = ok & (r_f >= ax) & (r_f <= ax + LEVATOR_MM) & ~hiatus
     lab[free & lev] = L.LEVATOR_ANI
     apex_z = lm["apex"][2]
-    ugd = (np.abs(x[..., 0]) < 28.0) & (z < apex_z - 1.0) & (z > apex_z - 11.0) & (y > sym[1] + 8.0) & (y < pc[1] + 12.0)
+    ugd = (np.abs(x[..., 0]) < 28.0) & (z < apex_z - 1.0) & (z > apex_z - 11.0) \
+        & (y > sym[1] + 8.0) & (y < pc[1] + 12.0)
     lab[free & ugd] = L.PELVIC_FLOOR
     xc, yc, r = lm["rect_centre"]
     q = np.sqrt(((x[..., 0] - xc) / 1.15) ** 2 + ((x[..., 1] - yc) / 0.9) ** 2)

@@ -6,7 +6,8 @@ from solver import labels as L
 from solver.anatomy import build_anatomy, build_day2
 from solver.anatomy.organs import day2_pose
 from solver.anatomy.pelvis import _sacrum_y0, draw_patient
-from solver.loads import day2_load, day2_targets, surface_displacements
+from solver.loads import surface_displacements
+from solver.matching import day2_load, day2_targets
 from solver.mesh import build_mesh
 from solver.scene import Filling, GridSpec, MatchLoad, MeshSettings, Scene, ShapeParams
 
