@@ -165,3 +165,14 @@ def test_imported_names_map_to_roles(anat0, tmp_path):
 def test_filling_is_validated():
     with pytest.raises(ValueError):
         Filling(bladder_volume_ml=5.0)
+
+
+def test_slice_plot_is_written(anat0, tmp_path):
+    from PIL import Image
+
+    from solver.anatomy.report import plot_slices
+    path = plot_slices(anat0, tmp_path / "slices.png")
+    with Image.open(path) as im:
+        w, h = im.size
+        px = np.asarray(im.convert("L"), float)
+    assert w > 800 and h > 500 and px.std() > 20      # three views, two windows, not a blank canvas
