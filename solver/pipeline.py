@@ -49,9 +49,9 @@ def _images(scene, anat: AnatomyVolume, inverse: np.ndarray):
     """(reference image, deformed image, deformed labels), each image with its own acquisition noise."""
     grid, im = anat.grid, scene.image
     rng = np.random.default_rng([int(scene.seed), 4242])
-    ref_img = (anat.image + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng)).astype(np.float32)
-    def_img = (warp_image(anat.image, inverse, grid)
-               + acquisition_noise(grid.shape, grid, im.noise_hu, im.noise_corr_mm, rng)).astype(np.float32)
+    noise = (im.noise_hu, im.noise_corr_mm, rng, im.noise_nps, im.noise_cutoff)
+    ref_img = (anat.image + acquisition_noise(grid.shape, grid, *noise)).astype(np.float32)
+    def_img = (warp_image(anat.image, inverse, grid) + acquisition_noise(grid.shape, grid, *noise)).astype(np.float32)
     return ref_img, def_img, warp_labels(anat.labels, inverse, grid).astype(np.uint8)
 
 
@@ -85,10 +85,15 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
 
     scene, anat = stage("anatomy", "anatomy", _anatomy, scene)
     grid = anat.grid
-    sel = stage("mesh+solve", "mesh_and_solve", solve_with_level_selection, scene, anat, progress=bar)
+    from solver.loads import day2_targets
+
+    targets = day2_targets(scene)  # day-2 label map of a surface-matching (match) load, else None
+    sel = stage("mesh+solve", "mesh_and_solve", solve_with_level_selection, scene, anat, target_labels=targets,
+                progress=bar)
     sol = sel.solution
     timings["chosen_level"] = sol.timings
-    box = stage("box sensitivity", "box_sensitivity", box_sensitivity, scene, anat, sel.coarsest_voxels, sel.coarsest)
+    box = stage("box sensitivity", "box_sensitivity", box_sensitivity, scene, anat, sel.coarsest_voxels, sel.coarsest,
+                target_labels=targets)
     zero_mask = np.isin(anat.labels, [lid for lid, m in scene.materials.items() if m.role in ("rigid", "outside")])
     tf = stage("truth fields", "truth_fields", truth_fields, sol.mesh.nodes, sol.mesh.tets, sol.u, grid,
                zero_mask=zero_mask)

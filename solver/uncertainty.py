@@ -19,16 +19,18 @@ BOX_GROWTH_MM = 32.0
 
 
 def box_sensitivity(scene, anat: AnatomyVolume, fine_voxels: float, base: SampledField | None = None,
-                    load=None, growth_mm: float = BOX_GROWTH_MM) -> dict:
+                    load=None, growth_mm: float = BOX_GROWTH_MM, target_labels=None) -> dict:
     """Per-region mean / p95 / max of |u_M - u_M+growth| (mm) at one level, M = ``scene.mesh.box_margin_mm``.
 
     ``base`` is the level's field with the scene's box if already solved; otherwise it is solved.
+    ``target_labels``: the day-2 label map of a surface-matching load (as the level selection gets it).
     """
     margin = float(scene.mesh.box_margin_mm)
     if base is None:
-        base = sample_solution(solve_level(scene, anat, fine_voxels, load=load, box_margin_mm=margin), anat.grid)
-    grown = sample_solution(solve_level(scene, anat, fine_voxels, load=load, box_margin_mm=margin + growth_mm),
-                            anat.grid)
+        base = sample_solution(solve_level(scene, anat, fine_voxels, target_labels, load=load, box_margin_mm=margin),
+                               anat.grid)
+    grown = sample_solution(solve_level(scene, anat, fine_voxels, target_labels, load=load,
+                                        box_margin_mm=margin + growth_mm), anat.grid)
     diff = field_difference(base, grown, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
     return {"box_margin_mm": margin, "growth_mm": growth_mm, "fine_voxels": float(fine_voxels),
             "regions": {r: v for r, v in diff.items() if isinstance(v, dict)}}
