@@ -19,17 +19,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-<<<<<<< HEAD
 from solver import labels as L
 from solver.anatomy import build_anatomy
-from solver.loads import ORGANS, dense_surface_points
-from solver.scene import GridSpec, MeshSettings, Scene, SurfaceLoad
-=======
-from . import labels as L
-from .anatomy import build_anatomy
-from .loads import dense_surface_points
-from .scene import GridSpec, MatchLoad, MeshSettings, Scene
->>>>>>> anatomy-v2
+from solver.loads import dense_surface_points
+from solver.scene import GridSpec, MatchLoad, MeshSettings, Scene
 
 log = logging.getLogger(__name__)
 
@@ -70,17 +63,12 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     Passed if the distance before is >= 4 mm and drops by >= 50 % (paper: 4.4 -> 1.7 mm). The 2 mm
     pelvis-v1 grid in both modes; the mesh is 4 mm at interfaces (quick) or 2 mm (full), linear model.
     """
-<<<<<<< HEAD
+    from solver.anatomy import build_day2
+    from solver.anatomy.report import prostate_contrast
     from solver.casestats import element_strain, volume_percentile
     from solver.fem import min_jacobian
     from solver.levels import solve_level
-=======
-    from .anatomy import build_day2
-    from .anatomy.report import prostate_contrast
-    from .fem import min_jacobian
-    from .matching import day2_load
-    from .pipeline import element_strain, solve_level, volume_percentile
->>>>>>> anatomy-v2
+    from solver.matching import day2_load
 
     t0 = time.perf_counter()
     load = day2_load(None, day2) if day2 is not None else MatchLoad()
@@ -92,31 +80,6 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     fine = 2.0 if quick else 1.0
     sol = solve_level(scene, anat, fine, target_labels=d2.labels)
     grid = anat.grid
-<<<<<<< HEAD
-    # day 2: parametric bladder filling and rectal distension on a finer mesh
-    day2_fine, rebuild_fine = (1.0, 2.0) if quick else (0.5, 1.0)
-    day2 = solve_level(scene, anat, day2_fine)
-    roi = day2.mesh.tets[day2.mesh.in_roi]  # the image ROI, not the mechanical box's padding
-    strain = element_strain(day2.mesh.nodes, roi, day2.u)
-    day2_strain = {"p99": volume_percentile(strain, day2.mesh.nodes, roi, 0.99),
-                   "max": float(strain.max()),
-                   "min_det_jacobian": float(min_jacobian(day2.mesh.nodes, day2.mesh.tets, day2.u).min())}
-    # day-2 "segmentation": the bladder and rectum surface meshes of day 2 (day-1 surfaces
-    # carried by the day-2 motion, 4 x 4 points per voxel face), as the paper matched
-    # surface meshes extracted from segmented CT
-    surfaces = {}
-    for organ, (wall, lumen) in ORGANS.items():
-        pairs = [(f"{organ}_outer", np.isin(anat.labels, (wall, lumen)))]
-        if match_lumens:
-            pairs.append((f"{organ}_lumen", anat.labels == lumen))
-        for key, region in pairs:
-            surfaces[key] = _displace_points(day2, dense_surface_points(region, grid))
-    # rebuild from day 1 with Dirichlet data on the bladder and rectum surfaces only
-    rebuilt = solve_level(scene, anat, rebuild_fine, load=SurfaceLoad(), target_surfaces=surfaces)
-    # prostate surface: day-1 surface points, their exact day-2 positions, and the rebuilt ones
-    # (day-2 surface sampled 8 x 8 per voxel face, so its sampling floor is ~0.05 voxel)
-=======
->>>>>>> anatomy-v2
     prost = anat.labels == L.PROSTATE
     pts = dense_surface_points(prost, grid, sub=2)
     # day-2 prostate surface: the day-1 surface under the generator's rigid pose (8 x 8 per face)
@@ -126,7 +89,8 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     b, a = _dist_stats(before), _dist_stats(after)
     reduction = 1.0 - a["mean_mm"] / b["mean_mm"] if b["mean_mm"] > 0 else 0.0
     detj = min_jacobian(sol.mesh.nodes, sol.mesh.tets, sol.u)
-    strain = element_strain(sol.mesh.nodes, sol.mesh.tets, sol.u)
+    roi = sol.mesh.tets if sol.mesh.in_roi is None else sol.mesh.tets[sol.mesh.in_roi]  # image ROI, not box padding
+    strain = element_strain(sol.mesh.nodes, roi, sol.u)
     res = {
         "name": "paper 3.1 verification (generator day 2, no inverse crime)",
         "quick": quick, "voxel_mm": float(grid.spacing[0]), "h_mm": fine * float(grid.spacing[0]),
@@ -140,7 +104,7 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
         "paper_cm": {"before": {"mean": PAPER_BEFORE_CM[0], "std": PAPER_BEFORE_CM[1]},
                      "after": {"mean": PAPER_AFTER_CM[0], "std": PAPER_AFTER_CM[1]}},
         "min_det_jacobian": float(detj.min()), "n_folded": int((detj <= 0).sum()),
-        "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, sol.mesh.tets, 0.99),
+        "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, roi, 0.99),
         "matching": sol.bc.info, "anatomy_contrast": prostate_contrast(anat.labels, anat.image),
         "folded": bool((detj <= 0).any()),
         "warnings": ([f"linear model folds {int((detj <= 0).sum())} tets (min det F {float(detj.min()):.3f}); the "

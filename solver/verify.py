@@ -18,12 +18,12 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from solver import fem
+from solver.checks import Check
 from solver.sphere import LameSphere, l2_error, octant_mesh
 
 log = logging.getLogger(__name__)
@@ -35,16 +35,6 @@ P2_QUICK_LEVELS = (4, 6)
 RATE_MIN = 1.8
 L2_MAX = 0.005
 LAYER_RATIO = 0.45  # radial layers per angular subdivision: near-isotropic elements for b = 2a
-
-
-@dataclass
-class Check:
-    name: str
-    passed: bool
-    figures: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return {"name": self.name, "passed": bool(self.passed), "figures": self.figures}
 
 
 def fitted_rate(dofs, errors) -> float:

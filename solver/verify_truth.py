@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import time
 
-from solver.verify import Check
+from solver.checks import Check
 
 log = logging.getLogger(__name__)
 
