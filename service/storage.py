@@ -232,7 +232,8 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
     boundary = _boundary(content_type)
     rx = _Receiver(tmp_dir, limit)
     try:
-        parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES)
+        parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES,
+                                 max_header_count=MAX_PART_HEADERS, max_header_size=MAX_PART_HEADER_BYTES)
         async for chunk in body:
             if chunk:
                 parser.write(chunk)
@@ -242,8 +243,6 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
         raise
     except Exception as exc:  # noqa: BLE001 - python-multipart raises several kinds on malformed bodies
         rx.abort()
-        if "max_size" in str(exc) or "exceed" in str(exc).lower():
-            raise UploadTooLarge(limit) from exc
         raise IngestError("bad_multipart", f"malformed multipart body: {str(exc)[:200]}",
                           "let curl or httpx build the form") from exc
     if rx._fh is not None:  # body ended inside the file part

@@ -5,7 +5,7 @@ from ..ingest import IngestError
 
 # Codes not listed are 422 (the request was understood; its content is not acceptable).
 INGEST_STATUS = {
-    "bad_multipart": 400, "bad_filename": 400, "bad_content_type": 400,
+    "bad_multipart": 400, "bad_content_type": 400,
     "too_large": 413, "field_too_large": 413, "too_many_parts": 413,
     "unknown_format": 415, "not_multipart": 415,
     "header_too_large": 431,

@@ -1,0 +1,176 @@
+"""Malformed HTTP uploads, on SQLite and PostgreSQL: each gets its 4xx (or 507/503) JSON error with
+its code, never a 500 or plain text, and leaves the database and the upload storage as they were."""
+import io
+import subprocess
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from service.models import Method, Submission
+
+from .conftest import register, uploads_on_disk, write_case
+
+URL = "/api/v1/cases/affine-1/submissions"
+SHAPE = (16, 20, 24)
+
+
+@pytest.fixture
+def case(api, data_dir):
+    register(api.factory, write_case(data_dir, "affine-1", "test"))
+
+
+def _npy(field=None) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, np.zeros(SHAPE + (3,), np.float32) if field is None else field)
+    return buf.getvalue()
+
+
+def _form(parts, boundary="b0und4ry") -> tuple[bytes, str]:
+    """Raw multipart body from (name, value bytes, filename bytes or None, extra header lines)."""
+    out = bytearray()
+    for name, value, filename, extra in parts:
+        disp = b'form-data; name="' + name + b'"' + (b'; filename="' + filename + b'"' if filename is not None else b"")
+        out += b"--" + boundary.encode() + b"\r\nContent-Disposition: " + disp + b"\r\n" + extra + b"\r\n" + value + b"\r\n"
+    out += b"--" + boundary.encode() + b"--\r\n"
+    return bytes(out), f"multipart/form-data; boundary={boundary}"
+
+
+def _upload_parts(filename=b"f.npy", method=b"m", extra_parts=(), file_extra=b""):
+    return [(b"method", method, None, b""), (b"field", _npy(), filename, file_extra), *extra_parts]
+
+
+def _post(api, parts=None, boundary="b0und4ry", headers=None, content_type=None, body=None):
+    if body is None:
+        body, ctype = _form(parts if parts is not None else _upload_parts(), boundary)
+    else:
+        ctype = None
+    h = {**api.auth, "Content-Type": content_type or ctype, **(headers or {})}
+    return api.client.post(URL, content=body, headers=h)
+
+
+def _state(api):
+    with api.factory() as s:
+        return (s.scalar(select(func.count(Submission.id))), s.scalar(select(func.count(Method.id))),
+                uploads_on_disk(api.settings))
+
+
+MANY_HEADERS = {f"x-h{i}": "1" for i in range(100)}
+CASES = [
+    # (id, request kwargs, status, code)
+    ("nul in filename", dict(parts=_upload_parts(filename=b"f\x00.npy")), 422, "bad_filename"),
+    ("4000-char filename", dict(parts=_upload_parts(filename=b"a" * 4000 + b".npy")), 422, "bad_filename"),
+    ("rtl override in filename", dict(parts=_upload_parts(filename="f\u202eypn.npy".encode())), 422, "bad_filename"),
+    ("filename not utf-8", dict(parts=_upload_parts(filename=b"\xff\xfe.npy")), 422, "bad_filename"),
+    ("path in filename is only its base name", dict(parts=_upload_parts(filename=b"../../etc/f.exe")), 415,
+     "unknown_format"),
+    ("nul in method", dict(parts=_upload_parts(method=b"m\x00x")), 422, "bad_method"),
+    ("crlf in method", dict(parts=_upload_parts(method=b"m\r\nx")), 422, "bad_method"),
+    ("rtl override in method", dict(parts=_upload_parts(method="m\u202ex".encode())), 422, "bad_method"),
+    ("boundary of 300 chars", dict(boundary="b" * 300), 400, "bad_content_type"),
+    ("boundary of 71 chars", dict(boundary="b" * 71), 400, "bad_content_type"),
+    ("200k-char content-type", dict(content_type="multipart/form-data; boundary=b0und4ry; x=" + "a" * 200_000), 431,
+     "header_too_large"),
+    ("2k-char content-type", dict(content_type="multipart/form-data; boundary=b0und4ry; x=" + "a" * 2000), 400,
+     "bad_content_type"),
+    ("100 headers", dict(headers=MANY_HEADERS), 431, "header_too_large"),
+    ("one 16 KiB header", dict(headers={"x-big": "a" * 16384}), 431, "header_too_large"),
+    ("10,000 parts of one name", dict(parts=_upload_parts(extra_parts=[(b"units", b"mm", None, b"")] * 10_000)), 422,
+     "duplicate_field"),
+    ("10,000 parts of distinct names",
+     dict(parts=_upload_parts(extra_parts=[(b"x%d" % i, b"1", None, b"") for i in range(10_000)])), 413,
+     "too_many_parts"),
+    ("two files", dict(parts=_upload_parts(extra_parts=[(b"field", _npy(), b"g.npy", b"")])), 422, "duplicate_field"),
+    ("file under another name", dict(parts=_upload_parts(extra_parts=[(b"other", b"1", b"g.npy", b"")])), 422,
+     "unexpected_file"),
+    ("20 KiB part header", dict(parts=_upload_parts(file_extra=b"X-Pad: " + b"a" * 20_000 + b"\r\n")), 400,
+     "bad_multipart"),
+    ("50 part headers", dict(parts=_upload_parts(file_extra=b"".join(b"X-%d: 1\r\n" % i for i in range(50)))), 400,
+     "bad_multipart"),
+    ("body cut inside the file", dict(body=_form(_upload_parts())[0][:5000]), 400, "bad_multipart"),
+    ("no parts at all", dict(body=b"--b0und4ry--\r\n", content_type="multipart/form-data; boundary=b0und4ry"), 422,
+     "missing_file"),
+    ("not multipart", dict(body=b"{}", content_type="application/json"), 415, "not_multipart"),
+]
+
+
+@pytest.mark.parametrize("kw,status,code", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_malformed_upload_is_a_json_4xx_and_changes_nothing(api, case, kw, status, code):
+    kw = dict(kw)
+    if "body" in kw and "content_type" not in kw:
+        kw["content_type"] = "multipart/form-data; boundary=b0und4ry"
+    before = _state(api)
+    r = _post(api, **kw)
+    assert r.status_code == status, r.text[:500]
+    assert r.headers["content-type"].startswith("application/json")
+    err = r.json()["error"]
+    assert err["code"] == code and err["message"] and "hint" in err
+    assert _state(api) == before == (0, 0, [])
+
+
+def test_a_good_upload_through_the_same_helpers_is_accepted(api, case):
+    """The malformed cases above differ from this one in one thing each."""
+    r = _post(api)
+    assert r.status_code == 202, r.text
+    n_sub, n_methods, files = _state(api)
+    assert (n_sub, n_methods, len(files)) == (1, 1, 1)
+
+
+def test_json_bodies_of_other_routes_are_limited(api):
+    r = api.client.post("/api/v1/methods", headers=api.auth,
+                        content=b'{"name": "x", "description": "' + b"a" * (2 << 20) + b'"}')
+    assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+
+    def chunks():  # no Content-Length: counted while it streams
+        yield b'{"name": "x", "description": "'
+        for _ in range(40):
+            yield b"a" * 65536
+        yield b'"}'
+    r = api.client.post("/api/v1/methods", headers={**api.auth, "Content-Type": "application/json"}, content=chunks())
+    assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+    with api.factory() as s:
+        assert s.scalar(select(func.count(Method.id))) == 0
+
+
+# -- storage that cannot be written ---------------------------------------------------
+
+def _no_paths(api, r):
+    assert str(api.settings.data_dir) not in r.text and "/tmp/" not in r.text and "uploads/" not in r.text
+
+
+def test_unwritable_upload_dir_is_503_without_a_path(api, case):
+    api.settings.uploads_dir.mkdir(parents=True, exist_ok=True)
+    (api.settings.uploads_dir / ".tmp").write_text("not a directory")
+    r = _post(api)
+    assert r.status_code == 503 and r.json()["error"]["code"] == "storage_unavailable", r.text
+    _no_paths(api, r)
+    n_sub, n_methods, _ = _state(api)
+    assert (n_sub, n_methods) == (0, 0)
+
+
+@pytest.fixture
+def small_tmpfs(api):
+    """A 64 KiB tmpfs mounted on the uploads dir (needs mount rights; skipped without them)."""
+    d = api.settings.uploads_dir
+    d.mkdir(parents=True, exist_ok=True)
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(d)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        yield d
+    finally:
+        subprocess.run(["umount", "-l", str(d)], check=False)
+
+
+def test_full_upload_dir_is_507_without_a_path(api, case, small_tmpfs):
+    r = _post(api)  # 92 kB of field into 64 KiB
+    assert r.status_code == 507 and r.json()["error"]["code"] == "storage_full", r.text
+    _no_paths(api, r)
+    assert _state(api)[:2] == (0, 0) and not list((small_tmpfs / ".tmp").iterdir())
+
+
+def test_read_only_upload_dir_is_503_without_a_path(api, case, small_tmpfs):
+    subprocess.run(["mount", "-o", "remount,ro", str(small_tmpfs)], check=True)
+    r = _post(api)
+    assert r.status_code == 503 and r.json()["error"]["code"] == "storage_unavailable", r.text
+    _no_paths(api, r)
+    assert _state(api)[:2] == (0, 0)
