@@ -3,9 +3,10 @@
 Run on PUBLIC cases only (the caller checks): on a hidden suite the warnings would leak
 information about the truth. The upload is re-scored with
 :func:`solver.scoring.score_field` under each alternative reading (negated, RAS<->LPS,
-voxel<->mm, forward<->inverse) and a warning is returned for every reading whose mean
+voxel<->mm, positions -> displacements, reversed components, forward<->inverse) and a warning is returned for every reading whose mean
 ε_abs over the ``domain`` region is at least ``ratio`` times smaller than the declared
-reading's.
+reading's. Two more readings name common mistakes that no declaration covers: positions
+x + u stored instead of displacements u, and components stored in (z, y, x) order.
 
 Speed: on grids above ``full_voxels`` voxels every reading (the declared one too) is
 scored on every ``stride``-th voxel along each axis: the truth and the field are both
@@ -61,6 +62,32 @@ def _convention(f, grid, d):
     return f, other, "convention=" + other
 
 
+def _undo_declared(f, grid, d):
+    """The values as the participant stored them (before the declared frame/units conversion)."""
+    if d.units == "voxel":
+        return mm_to_voxel(f, grid)
+    return ras_to_lps(f) if d.frame == "ras" else f
+
+
+def _redo_declared(raw, grid, d):
+    if d.units == "voxel":
+        return voxel_to_mm(raw, grid)
+    return ras_to_lps(raw) if d.frame == "ras" else raw
+
+
+def _positions(f, grid, d):
+    # Stored positions x + u (in the declared frame; in voxel units the index i + u) read as displacements
+    # become, once converted, x + u (mm) or x + u - origin (voxel): subtract the voxel centres back.
+    centres = grid.voxel_centers()
+    if d.units == "voxel":
+        centres -= np.asarray(grid.origin)
+    return f - centres, d.convention, "displacement = field - x"
+
+
+def _reversed(f, grid, d):
+    return _redo_declared(_undo_declared(f, grid, d)[..., ::-1], grid, d), d.convention, "components (z, y, x)"
+
+
 READINGS = (
     Reading("negated", "sign_flip_suspected", _negated,
             "the field scores {ratio:.1f}x better negated: it may point the other way (x - u instead of x + u)"),
@@ -70,6 +97,12 @@ READINGS = (
     Reading("units", "units_suspected", _units,
             "the field scores {ratio:.1f}x better read as {reading}: VoxelMorph, MONAI and Learn2Reg give voxel "
             "units, ITK-based tools give mm"),
+    Reading("positions", "positions_suspected", _positions,
+            "the field scores {ratio:.1f}x better with the voxel positions subtracted: it may hold positions "
+            "x + u (a deformation or coordinate map) instead of displacements u"),
+    Reading("component_order", "component_order_suspected", _reversed,
+            "the field scores {ratio:.1f}x better with its components reversed: they may be stored in (z, y, x) "
+            "order (array-axis order) instead of the physical (x, y, z) order"),
     Reading("convention", "convention_suspected", _convention,
             "the field scores {ratio:.1f}x better read as {reading}: fixed and moving images may be swapped "
             "(inverse = fixed is the deformed image, moving the reference image)"),

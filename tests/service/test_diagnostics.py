@@ -63,3 +63,30 @@ def test_reads_the_upload_when_given_a_path(truth, tmp_path):
     warnings = diagnose(truth=truth, path=tmp_path / "stored.npy", filename="mine.npy", declared=Declared(),
                         scores={})
     assert warnings[0]["reading"] == "negated" and "npy" in warnings[0]["message"]
+
+
+@pytest.mark.parametrize("declared", [Declared(), Declared(frame="ras"), Declared(units="voxel")])
+def test_positions_instead_of_displacements_are_named(truth, declared):
+    """y + w(y) (a coordinate map, e.g. what some tools call a deformation field) read as w."""
+    positions = truth.grid.voxel_centers() + _w(truth)
+    if declared.units == "voxel":  # index-space positions i + w_vox, converted as declared
+        stored = truth.grid.physical_to_index(positions)
+        canonical = stored @ truth.grid.index_to_physical_matrix.T
+    else:
+        canonical = positions  # RAS positions converted RAS -> LPS are LPS positions again
+    warnings = diagnose(truth, canonical, None, declared)
+    assert warnings[0]["code"] == "positions_suspected" and "x + u" in warnings[0]["message"]
+    assert warnings[0]["eps_abs_mean"] < 1e-4 < warnings[0]["declared_eps_abs_mean"]
+
+
+@pytest.mark.parametrize("declared", [Declared(), Declared(frame="ras"), Declared(units="voxel")])
+def test_components_in_reverse_order_are_named(truth, declared):
+    w = _w(truth)
+    stored = {"lps": w, "ras": ras_to_lps(w)}[declared.frame] if declared.units == "mm" else \
+        mm_to_voxel(w, truth.grid)
+    stored = stored[..., ::-1]  # (z, y, x) as stored
+    canonical = ras_to_lps(stored) if declared.frame == "ras" else \
+        (stored @ truth.grid.index_to_physical_matrix.T if declared.units == "voxel" else stored)
+    warnings = diagnose(truth, canonical, None, declared)
+    assert warnings[0]["code"] == "component_order_suspected" and "(z, y, x)" in warnings[0]["message"]
+    assert warnings[0]["eps_abs_mean"] < 1e-4
