@@ -1,7 +1,9 @@
 """Malformed HTTP uploads, on SQLite and PostgreSQL: each gets its 4xx (or 507/503) JSON error with
 its code, never a 500 or plain text, and leaves the database and the upload storage as they were."""
 import io
+import os
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -174,3 +176,41 @@ def test_read_only_upload_dir_is_503_without_a_path(api, case, small_tmpfs):
     assert r.status_code == 503 and r.json()["error"]["code"] == "storage_unavailable", r.text
     _no_paths(api, r)
     assert _state(api)[:2] == (0, 0)
+
+
+# -- the filed attack, over HTTP ---------------------------------------------------------
+
+def _attack_files(api, tmp_path):
+    """MHA/NRRD uploads that point ITK at a real server file holding a perfect answer."""
+    import SimpleITK as sitk
+
+    from solver.grid import Grid
+
+    from .conftest import truth_inverse
+
+    grid = Grid.from_dict(api.client.get("/api/v1/cases/affine-1").json()["grid"])
+    secret = tmp_path / "secret.raw"
+    truth_inverse(api.settings.data_dir / "cases" / "test" / "affine-1.h5").astype(np.float32).tofile(secret)
+    fifo = tmp_path / "server.fifo"
+    os.mkfifo(fifo)
+    zeros = grid.to_sitk(np.zeros(grid.shape + (3,), np.float32), is_vector=True)
+    sitk.WriteImage(zeros, str(tmp_path / "z.mha"))
+    sitk.WriteImage(zeros, str(tmp_path / "z.nrrd"))
+    mha = (tmp_path / "z.mha").read_bytes()
+    head, _, data = (tmp_path / "z.nrrd").read_bytes().partition(b"\n\n")
+    out = {}
+    for target in (secret, fifo, "/dev/zero"):
+        line = f"ElementDataFile : {target}\n".encode()
+        out[f"mha->{Path(target).name}"] = ("f.mha", mha.replace(b"ElementDataFile = LOCAL", line + b"ElementDataFile = LOCAL"))
+        out[f"nrrd->{Path(target).name}"] = ("f.nhdr", head + f"\ndata file: {target}\n\n".encode() + data)
+    return out, fifo
+
+
+def test_files_pointing_at_server_files_are_refused_over_http(api, case, tmp_path):
+    files, fifo = _attack_files(api, tmp_path)
+    for label, (name, payload) in files.items():
+        r = api.upload("affine-1", payload, filename=name, method="attack")
+        assert r.status_code == 422 and r.json()["error"]["code"] == "external_data", (label, r.text)
+    with pytest.raises(OSError):  # nobody holds the FIFO open for reading: a non-blocking writer gets ENXIO
+        os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
+    assert _state(api) == (0, 0, [])
