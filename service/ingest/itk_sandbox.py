@@ -17,7 +17,7 @@ from .errors import IngestError, corrupt
 
 CHILD = Path(__file__).with_name("_itk_child.py")
 TIMEOUT_S = 30.0
-MEM_BYTES = 2 << 30  # address space: SimpleITK's import maps about 0.5 GiB; a header needs little more
+MEM_BYTES = 2 << 30  # address space: SimpleITK's import maps about 0.4 GiB; a header needs little more
 CPU_S = 20
 
 

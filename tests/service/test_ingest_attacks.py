@@ -158,7 +158,6 @@ def test_malformed_mha_headers(tmp_path, edit, code):
 
 
 def test_itk_child_is_stopped_at_its_time_and_memory_limits():
-    hdr = sitk.ImageFileReader  # noqa: F841 - the parent needs no ITK; the child imports it
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI", timeout_s=0.01)
     assert e.value.code == "read_timeout" and http_status(e.value) == 422
