@@ -2,15 +2,21 @@
 
 Only a header ever goes to ITK (the readers decode the data themselves), and it goes as bytes
 on a pipe into a file the child writes itself: ITK never opens the uploaded file, so it cannot
-follow a path the upload names, block on a FIFO or device, or hold an API thread. A child
-that hangs is killed after ``timeout_s``; one that allocates past ``mem_bytes`` fails.
+follow a path the upload names, block on a FIFO or device, or hold an API thread. The child is
+long-lived (one per process, started on first use; importing SimpleITK costs a fraction of a
+second), answers one request at a time, runs with RLIMIT_AS, and is killed and replaced when an
+answer takes longer than ``timeout_s`` or when it dies.
 """
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import select
+import struct
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 from .errors import IngestError, corrupt
@@ -18,7 +24,59 @@ from .errors import IngestError, corrupt
 CHILD = Path(__file__).with_name("_itk_child.py")
 TIMEOUT_S = 30.0
 MEM_BYTES = 2 << 30  # address space: SimpleITK's import maps about 0.4 GiB; a header needs little more
-CPU_S = 20
+
+_lock = threading.Lock()
+_children: dict[int, tuple[int, subprocess.Popen]] = {}  # mem_bytes -> (owner pid, child)
+
+
+def _start(mem_bytes: int) -> subprocess.Popen:
+    env = {"PATH": os.environ.get("PATH", ""), "ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.Popen([sys.executable, "-I", str(CHILD), str(int(mem_bytes))], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env, close_fds=True)
+
+
+def _child(mem_bytes: int) -> subprocess.Popen:
+    owner, proc = _children.get(mem_bytes, (None, None))
+    if owner != os.getpid() or proc.poll() is not None:  # none yet, inherited through fork, or dead
+        proc = _start(mem_bytes)
+        _children[mem_bytes] = (os.getpid(), proc)
+    return proc
+
+
+def _drop(mem_bytes: int) -> None:
+    owner, proc = _children.pop(mem_bytes, (None, None))
+    if proc is not None and owner == os.getpid():
+        proc.kill()
+        proc.wait()
+
+
+def stop() -> None:
+    """Stop this process's ITK children (they are started again when needed)."""
+    with _lock:
+        for mem in list(_children):
+            _drop(mem)
+
+
+atexit.register(stop)
+
+
+def _ask(header: bytes, suffix: str, timeout_s: float, mem_bytes: int) -> bytes | None:
+    """One JSON line from the child, b'' if it died, None on timeout (then it is killed)."""
+    proc = _child(mem_bytes)
+    try:
+        proc.stdin.write(struct.pack("<II", len(suffix), len(header)) + suffix.encode("ascii") + header)
+        proc.stdin.flush()
+    except (BrokenPipeError, OSError):
+        _drop(mem_bytes)
+        return b""
+    ready, _, _ = select.select([proc.stdout], [], [], timeout_s)
+    if not ready:
+        _drop(mem_bytes)
+        return None
+    line = proc.stdout.readline()
+    if not line:
+        _drop(mem_bytes)
+    return line
 
 
 def itk_header_info(header: bytes, suffix: str, filename: str, what: str, *, timeout_s: float = TIMEOUT_S,
@@ -27,20 +85,15 @@ def itk_header_info(header: bytes, suffix: str, filename: str, what: str, *, tim
 
     Raises IngestError ``corrupt_file`` when ITK refuses the header or the child dies, and
     ``read_timeout`` when it runs past ``timeout_s``."""
-    env = {"PATH": os.environ.get("PATH", ""), "ITK_GLOBAL_DEFAULT_NUMBER_OF_THREADS": "1",
-           "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-I", str(CHILD), str(int(mem_bytes)), str(CPU_S), suffix]
+    with _lock:
+        line = _ask(header, suffix, timeout_s, mem_bytes)
+    if line is None:
+        raise IngestError("read_timeout", f"reading the {what} header of {filename} took over {timeout_s:g} s "
+                          "and was stopped", f"re-save the field as a standard {what} file")
     try:
-        done = subprocess.run(cmd, input=header, capture_output=True, timeout=timeout_s, env=env, check=False)
-    except subprocess.TimeoutExpired:
-        raise IngestError("read_timeout", f"reading the {what} header of {filename} took over {timeout_s:.0f} s "
-                          "and was stopped", f"re-save the field as a standard {what} file") from None
-    if done.returncode != 0:
-        raise corrupt(filename, what, f"the header reader stopped (exit {done.returncode})")
-    try:
-        info = json.loads(done.stdout.decode("utf-8", "replace").strip().splitlines()[-1])
-    except (ValueError, IndexError):
-        raise corrupt(filename, what, "the header reader gave no answer") from None
+        info = json.loads(line.decode("utf-8", "replace"))
+    except ValueError:
+        raise corrupt(filename, what, "the header reader stopped without an answer") from None
     if "error" in info:
         raise corrupt(filename, what, info["error"])
     return info

@@ -158,6 +158,9 @@ def test_malformed_mha_headers(tmp_path, edit, code):
 
 
 def test_itk_child_is_stopped_at_its_time_and_memory_limits():
+    from service.ingest import itk_sandbox
+
+    itk_sandbox.stop()  # a cold child: importing ITK alone takes longer than 10 ms
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI", timeout_s=0.01)
     assert e.value.code == "read_timeout" and http_status(e.value) == 422
@@ -167,3 +170,13 @@ def test_itk_child_is_stopped_at_its_time_and_memory_limits():
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
     assert e.value.code == "corrupt_file" and "t.nii" in e.value.message
+    pid = itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid  # the child outlives a refused header ...
+    with pytest.raises(IngestError):
+        itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
+    assert itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid == pid
+    os.kill(pid, 9)  # ... and one that died is replaced
+    with pytest.raises(IngestError) as e:
+        itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
+    with pytest.raises(IngestError) as e:
+        itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
+    assert e.value.code == "corrupt_file" and itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid != pid
