@@ -214,3 +214,110 @@ def test_files_pointing_at_server_files_are_refused_over_http(api, case, tmp_pat
     with pytest.raises(OSError):  # nobody holds the FIFO open for reading: a non-blocking writer gets ENXIO
         os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
     assert _state(api) == (0, 0, [])
+
+
+# -- malformed files, over HTTP ------------------------------------------------------
+
+def _case_grid():
+    from tests.solver.test_bundle_scoring import affine_case
+
+    return affine_case().grid
+
+
+def _sitk_bytes(tmp_path, name, field, grid=None, compress=False):
+    import SimpleITK as sitk
+
+    grid = grid or _case_grid()
+    p = tmp_path / ("w" + name[name.index("."):])
+    sitk.WriteImage(grid.to_sitk(field, is_vector=field.ndim == 4), str(p), compress)
+    return p.read_bytes()
+
+
+def _f32(shape=None, fill=0.0):
+    return np.full((shape or SHAPE) + (3,), fill, np.float32)
+
+
+def _nifti_bomb(tmp_path):
+    import gzip
+
+    import nibabel as nib
+
+    h = nib.Nifti1Header()
+    h.set_data_shape((10000, 10000, 10000, 1, 3))
+    h.set_data_dtype(np.float32)
+    h["vox_offset"], h["magic"] = 352, b"n+1"
+    return gzip.compress(h.binaryblock + b"\0" * 4 + bytes(1 << 12))
+
+
+def _h5(build):
+    import h5py
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        build(f)
+    return buf.getvalue()
+
+
+def _npz_bomb():
+    buf = io.BytesIO()
+    np.savez_compressed(buf, displacement=np.zeros((96, 96, 96, 3), np.float32))
+    return buf.getvalue()
+
+
+def _cut(data: bytes) -> bytes:
+    return data[: int(len(data) * 0.7)]
+
+
+def _other_grid():
+    from solver.grid import Grid
+
+    return Grid(**{**_case_grid().to_dict(), "size": (23, 20, 16)})
+
+
+def _with_nan(a):
+    a = a.copy()
+    a[3, 4, 5, 1] = np.nan
+    return a
+
+
+FILES = [
+    # (id, filename, bytes builder (tmp_path) -> bytes, status, code)
+    ("truncated nii.gz", "f.nii.gz", lambda t: _cut(_sitk_bytes(t, "f.nii.gz", _f32(fill=1.5))), 422, "corrupt_file"),
+    ("garbage mha", "f.mha", lambda t: np.random.default_rng(0).bytes(4000), 422, "corrupt_file"),
+    ("garbage nrrd", "f.nrrd", lambda t: b"NRRD0004\n" + np.random.default_rng(1).bytes(4000), 422,
+     "corrupt_file"),
+    ("garbage h5", "f.h5", lambda t: np.random.default_rng(2).bytes(4000), 422, "corrupt_file"),
+    ("empty npz", "f.npz", lambda t: b"", 422, "corrupt_file"),
+    ("mha with detached raw", "f.mhd", lambda t: _sitk_bytes(t, "f.mha", _f32()).replace(
+        b"ElementDataFile = LOCAL", b"ElementDataFile = f.raw"), 422, "external_data"),
+    ("mha lowercase key", "f.mha", lambda t: _sitk_bytes(t, "f.mha", _f32()).replace(
+        b"ElementDataFile = LOCAL", b"elementdatafile: /etc/hostname\nElementDataFile = LOCAL"), 422, "external_data"),
+    ("nrrd data file", "f.nhdr", lambda t: _sitk_bytes(t, "f.nrrd", _f32()).replace(
+        b"\n\n", b"\ndata file: ../../physreg.db\n\n", 1), 422, "external_data"),
+    ("mha bomb", "f.mha", lambda t: _sitk_bytes(t, "f.mha", _f32(), compress=True).replace(
+        b"DimSize = 24 20 16", b"DimSize = 4000 4000 4000"), 413, "too_large"),
+    ("nifti bomb", "f.nii.gz", _nifti_bomb, 413, "too_large"),
+    ("npz bomb", "f.npz", lambda t: _npz_bomb(), 413, "too_large"),
+    ("hdf5 external link", "f.h5", lambda t: _h5(lambda f: f.__setitem__(
+        "displacement", __import__("h5py").ExternalLink("/etc/hostname", "/x"))), 422, "hdf5_external_refused"),
+    ("int16 mha", "f.mha", lambda t: _sitk_bytes(t, "f.mha", np.zeros(SHAPE + (3,), np.int16)), 422, "bad_dtype"),
+    ("scalar nrrd", "f.nrrd", lambda t: _sitk_bytes(t, "f.nrrd", np.zeros(SHAPE, np.float32)), 422,
+     "bad_components"),
+    ("nan in mha", "f.mha", lambda t: _sitk_bytes(t, "f.mha", _with_nan(_f32())), 422, "non_finite"),
+    ("wrong grid nifti", "f.nii.gz", lambda t: _sitk_bytes(t, "f.nii.gz", _f32((16, 20, 23)), _other_grid()), 422,
+     "wrong_grid"),
+    ("text mha", "f.mha", lambda t: _sitk_bytes(t, "f.mha", _f32()).replace(b"BinaryData = True",
+                                                                             b"BinaryData = False"), 422,
+     "unsupported_encoding"),
+    ("ascii nrrd", "f.nrrd", lambda t: _sitk_bytes(t, "f.nrrd", _f32()).replace(b"encoding: raw", b"encoding: ascii"),
+     422, "unsupported_encoding"),
+]
+
+
+@pytest.mark.parametrize("filename,build,status,code", [f[1:] for f in FILES], ids=[f[0] for f in FILES])
+def test_malformed_file_is_a_json_4xx_and_changes_nothing(api, case, tmp_path, filename, build, status, code):
+    payload = build(tmp_path)
+    r = api.upload("affine-1", payload, filename=filename)
+    assert r.status_code == status, r.text[:300]
+    assert r.json()["error"]["code"] == code, r.text[:300]
+    assert _state(api) == (0, 0, [])

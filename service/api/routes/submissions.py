@@ -39,7 +39,7 @@ UPLOAD_FORM = {
             "runtime_s": {"type": "number", "example": 12.5, "description": "declared wall time of the method"},
         }}}}},
 }
-ERRORS = {s: {"model": ErrorResponse} for s in (400, 401, 404, 413, 415, 422, 429)}
+ERRORS = {s: {"model": ErrorResponse} for s in (400, 401, 404, 413, 415, 422, 429, 431, 503, 507)}
 
 
 @dataclass
