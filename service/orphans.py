@@ -5,6 +5,7 @@
 """
 from __future__ import annotations
 
+import fcntl
 import logging
 import os
 import time
@@ -14,15 +15,48 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 TMP_DIR = ".tmp"
-TMP_GRACE_S = 60.0
 
 
-def clean_tmp(uploads_dir: Path, older_than_s: float = TMP_GRACE_S) -> int:
+def lock_in_use(path: Path) -> int:
+    """Open ``path`` and take an exclusive flock on it; returns the descriptor (close it to release).
+
+    The receiving process holds this on its temp file until commit or discard; the lock goes with
+    the process if it is killed. Raises BlockingIOError when another descriptor holds it."""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise
+    return fd
+
+
+def in_use(p: Path) -> bool:
+    """True while a live receiver holds the temp file's lock."""
+    try:
+        os.close(lock_in_use(p))
+    except BlockingIOError:
+        return True
+    return False
+
+
+def _remove_if_unused(p: Path) -> bool:
+    try:
+        fd = lock_in_use(p)
+    except BlockingIOError:
+        return False  # an upload in flight, in this or another process
+    try:
+        p.unlink()
+    finally:
+        os.close(fd)
+    return True
+
+
+def clean_tmp(uploads_dir: Path, older_than_s: float = 0.0) -> int:
     """Remove temp files of interrupted uploads under ``uploads_dir/.tmp``; returns how many.
 
-    Run at service start. Only files not written for ``older_than_s`` go: another API process
-    sharing the data dir may be receiving an upload right now (its file's mtime moves with every
-    chunk); a file left by a killed upload is older than that by the time anyone restarts."""
+    Run at service start. A file whose receiver is alive holds a lock and is left alone, so this
+    is safe while other API processes share the data dir; ``older_than_s`` adds an age condition."""
     tmp = Path(uploads_dir) / TMP_DIR
     if not tmp.is_dir():
         return 0
@@ -30,8 +64,7 @@ def clean_tmp(uploads_dir: Path, older_than_s: float = TMP_GRACE_S) -> int:
     for p in tmp.iterdir():
         try:
             if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s:
-                p.unlink()
-                n += 1
+                n += _remove_if_unused(p)
         except OSError as exc:
             log.warning("could not remove a leftover upload temp file: %s", exc)
     if n:
@@ -70,7 +103,8 @@ def find_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
             if not p.is_file() or now - p.stat().st_mtime < min_age_s:
                 continue
             if p.parent.name == TMP_DIR and p.parent.parent == uploads:
-                tmp.append(p)
+                if not in_use(p):
+                    tmp.append(p)
             elif os.path.normpath(p.relative_to(root).as_posix()) not in known:
                 stored.append(p)
     size = 0
@@ -85,9 +119,14 @@ def find_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
 def remove_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
     """Delete what :func:`find_orphans` reports; returns what was removed."""
     found = find_orphans(settings, min_age_s)
+    removed = []
     for p in found.stored + found.tmp:
         try:
-            p.unlink()
+            if p in found.stored:
+                p.unlink()
+                removed.append(p)
+            elif _remove_if_unused(p):
+                removed.append(p)
         except FileNotFoundError:
             pass
-    return found
+    return Orphans([p for p in found.stored if p in removed], [p for p in found.tmp if p in removed], found.nbytes)

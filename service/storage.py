@@ -9,8 +9,9 @@ part headers of at most :data:`MAX_PART_HEADER_BYTES`, a boundary of at most 70 
 (RFC 2046), and a file name of at most 255 characters without control or bidi characters.
 A disk that is full or cannot be written answers 507 / 503 without naming any server path.
 
-Temp files of uploads that were killed mid-way are removed at service start
-(:func:`clean_tmp`); :func:`find_orphans` / :func:`remove_orphans` deal with stored files that
+A temp file carries an flock from creation until it is committed or discarded, so temp files of
+uploads that were killed mid-way (no lock: it died with the process) are removed at service start
+(:func:`clean_tmp`) while those of other live API processes are left alone; :func:`find_orphans` / :func:`remove_orphans` deal with stored files that
 no submission row points at.
 """
 from __future__ import annotations
@@ -28,11 +29,11 @@ from typing import AsyncIterator
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from .ingest import IngestError, detect_format, suffix_of
-from .orphans import TMP_DIR, Orphans, clean_tmp, find_orphans, remove_orphans
+from .orphans import TMP_DIR, Orphans, clean_tmp, find_orphans, lock_in_use, remove_orphans
 
 log = logging.getLogger(__name__)
 __all__ = ["FILE_FIELD", "TMP_DIR", "Orphans", "ReceivedUpload", "UploadTooLarge", "check_filename", "clean_tmp",
-           "commit_upload", "find_orphans", "receive_upload", "remove_orphans", "storage_error"]
+           "commit_upload", "find_orphans", "lock_in_use", "receive_upload", "remove_orphans", "storage_error"]
 
 FILE_FIELD = "field"
 MAX_FORM_FIELD_BYTES = 64 * 1024
@@ -71,12 +72,20 @@ class ReceivedUpload:
     size: int
     sha256: str
     fields: dict[str, str] = field(default_factory=dict)
+    lock_fd: int | None = field(default=None, repr=False)  # flock held while the temp file is in use
+
+    def release(self) -> None:
+        """Drop the in-use lock (after commit or discard); :func:`clean_tmp` may then remove a temp file."""
+        if self.lock_fd is not None:
+            os.close(self.lock_fd)
+            self.lock_fd = None
 
     def discard(self) -> None:
         try:
             self.path.unlink()
         except FileNotFoundError:
             pass
+        self.release()
 
 
 def check_filename(raw: bytes) -> str:
@@ -170,9 +179,10 @@ class _Receiver:
         try:
             self.tmp_dir.mkdir(parents=True, exist_ok=True)
             self._fh = open(path, "xb")
+            lock_fd = lock_in_use(path)
         except OSError as exc:
             raise storage_error(exc) from None
-        self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="")
+        self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="", lock_fd=lock_fd)
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self._fh is not None:
@@ -266,4 +276,5 @@ def commit_upload(upload: ReceivedUpload, data_dir: Path, case_pk: int) -> Path:
     except OSError as exc:
         raise storage_error(exc) from None
     upload.path = dst
+    upload.release()
     return rel

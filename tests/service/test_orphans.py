@@ -1,10 +1,13 @@
 """Leftovers of killed uploads: temp files cleaned at service start, orphaned stored files found and removed."""
+import asyncio
 import os
 import time
 
 import numpy as np
+import pytest
 
-from service.storage import clean_tmp, find_orphans, remove_orphans
+from service.orphans import in_use
+from service.storage import clean_tmp, commit_upload, find_orphans, lock_in_use, receive_upload, remove_orphans
 
 from .conftest import add_submission, make_settings, register, write_case
 
@@ -38,15 +41,39 @@ def test_find_and_remove_orphans_keeps_every_referenced_file(fresh_db, data_dir)
     assert find_orphans(settings).stored == [] and find_orphans(settings, min_age_s=0).stored == [young]
 
 
-def test_service_start_removes_stale_temp_files_only(db, settings):
+def test_service_start_removes_temp_files_no_live_receiver_holds(db, settings):
     from fastapi.testclient import TestClient
 
     from service.app import create_app
 
-    stale = _old(settings.uploads_dir / ".tmp" / "tmp-killed.npy", age_s=600)
-    live = settings.uploads_dir / ".tmp" / "tmp-in-flight.npy"  # another process is writing it now
+    killed = settings.uploads_dir / ".tmp" / "tmp-killed.npy"  # its receiver died: no lock, however young
+    killed.parent.mkdir(parents=True)
+    killed.write_bytes(b"x")
+    live = settings.uploads_dir / ".tmp" / "tmp-in-flight.npy"  # another process is receiving it now
     live.write_bytes(b"z")
-    with TestClient(create_app(settings, session_factory=db)) as c:
-        assert c.get("/healthz").status_code == 200
-    assert not stale.exists() and live.exists()
-    assert clean_tmp(settings.uploads_dir, older_than_s=0) == 1 and not live.exists()
+    fd = lock_in_use(live)
+    try:
+        with TestClient(create_app(settings, session_factory=db)) as c:
+            assert c.get("/healthz").status_code == 200
+        assert not killed.exists() and live.exists()
+        assert clean_tmp(settings.uploads_dir) == 0 and live.exists()
+        with pytest.raises(BlockingIOError):
+            lock_in_use(live)
+    finally:
+        os.close(fd)
+    assert clean_tmp(settings.uploads_dir) == 1 and not live.exists()
+
+
+def test_a_received_upload_is_locked_until_committed_or_discarded(tmp_path):
+    from .test_storage import CT, _body
+
+    for finish in ("commit", "discard"):
+        body, _ = _body(1)
+        up = asyncio.run(receive_upload(CT, body, tmp_path / "uploads" / ".tmp", limit=4 << 20))
+        assert in_use(up.path) and clean_tmp(tmp_path / "uploads") == 0 and up.path.exists()
+        if finish == "commit":
+            commit_upload(up, tmp_path, case_pk=1)
+            assert up.path.exists() and not in_use(up.path)
+        else:
+            up.discard()
+            assert not up.path.exists() and up.lock_fd is None
