@@ -6,8 +6,8 @@ spelling of a key slips past a check that another reader would honour.
 """
 from __future__ import annotations
 
+import math
 import re
-from dataclasses import dataclass, field
 
 from .common import MAX_HEADER_BYTES
 from .errors import corrupt
@@ -18,20 +18,6 @@ _SEPARATOR = re.compile(r"[=:]")
 def norm_key(key: str) -> str:
     """'Element Data_File' -> 'elementdatafile'."""
     return re.sub(r"[\s_\-]", "", key).lower()
-
-
-@dataclass
-class HeaderLine:
-    key: str        # normalized
-    raw_key: str
-    value: str      # stripped
-    end: int        # byte offset just after this line's newline
-
-
-@dataclass
-class TextHeader:
-    lines: list[HeaderLine] = field(default_factory=list)
-    values: dict[str, str] = field(default_factory=dict)
 
 
 def split_line(text: str) -> tuple[str, str] | None:
@@ -63,8 +49,6 @@ def read_head(f, filename: str, what: str) -> bytes:
 
 def parse_floats(value: str, n: int, filename: str, what: str, key: str) -> list[float]:
     """Exactly ``n`` finite floats separated by spaces, commas or parentheses."""
-    import math
-
     parts = [p for p in re.split(r"[\s,()]+", value) if p]
     try:
         out = [float(p) for p in parts]

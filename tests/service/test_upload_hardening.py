@@ -321,3 +321,18 @@ def test_malformed_file_is_a_json_4xx_and_changes_nothing(api, case, tmp_path, f
     assert r.status_code == status, r.text[:300]
     assert r.json()["error"]["code"] == code, r.text[:300]
     assert _state(api) == (0, 0, [])
+
+
+def test_an_unexpected_server_error_is_json_without_details(settings):
+    """A database that cannot be reached (every session fails): 500, JSON, no traceback or path."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    def broken():
+        raise RuntimeError(f"cannot open {settings.data_dir}/physreg.db")
+
+    with TestClient(create_app(settings, session_factory=broken), raise_server_exceptions=False) as c:
+        r = c.get("/api/v1/suites")
+    assert r.status_code == 500 and r.headers["content-type"].startswith("application/json")
+    assert r.json()["error"]["code"] == "internal_error" and str(settings.data_dir) not in r.text
