@@ -108,11 +108,11 @@ def _protocol_class():
 
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
-            self._in_head, self._head_bytes = True, 0
+            self._in_head, self._head_bytes, self._tail = True, 0, b""
 
         def on_message_begin(self) -> None:
             super().on_message_begin()
-            self._in_head, self._head_bytes = True, 0
+            self._in_head, self._head_bytes, self._tail = True, 0, b""
 
         def on_headers_complete(self) -> None:
             self._in_head = False
@@ -120,7 +120,12 @@ def _protocol_class():
 
         def data_received(self, data: bytes) -> None:
             if self._in_head:
-                self._head_bytes += len(data)
+                # Only the bytes up to the blank line that ends the head count: a client sends the head
+                # and the start of the body in one write. The last 3 bytes carry a CRLFCRLF split over reads.
+                seen = self._tail + data
+                end = seen.find(b"\r\n\r\n")
+                self._head_bytes += len(data) if end < 0 else max(0, end + 4 - len(self._tail))
+                self._tail = seen[-3:]
                 if self._head_bytes > MAX_HEAD_BYTES + MAX_HEADER_BYTES:
                     self._reject()
                     return

@@ -82,3 +82,23 @@ def test_header_count_and_normal_requests_on_the_real_server(server):
     assert raw.startswith(b"HTTP/1.1 431") and json.loads(raw.partition(b"\r\n\r\n")[2])["error"]["code"] == \
         "header_too_large"
     assert len(b"X-1: 1\r\n") * 200 < MAX_HEAD_BYTES  # refused by count, not by size
+
+
+@pytest.mark.parametrize("split", [None, 7, 3])
+def test_head_and_body_in_one_write_count_only_the_head(server, split):
+    """A client writes the head and megabytes of body at once (or the blank line split over writes):
+    only the head counts toward the limit; the route answers (401 here: no token), not 431."""
+    body = b"--B\r\nContent-Disposition: form-data; name=\"field\"; filename=\"f.npy\"\r\n\r\n" + b"\0" * (2 << 20)
+    head = (b"POST /api/v1/cases/x/submissions HTTP/1.1\r\nHost: x\r\nConnection: close\r\n"
+            b"Content-Type: multipart/form-data; boundary=B\r\nContent-Length: %d\r\n\r\n" % len(body))
+    data = head + body
+    with socket.create_connection(("127.0.0.1", server)) as s:
+        if split is None:
+            s.sendall(data)
+        else:  # the CRLFCRLF cut in the middle, in two writes with a pause
+            cut = len(head) - split
+            s.sendall(data[:cut])
+            time.sleep(0.2)
+            s.sendall(data[cut:])
+        raw = _response(s)
+    assert raw.startswith(b"HTTP/1.1 401"), raw[:300]
