@@ -110,8 +110,10 @@ def _protocol_class():
             super().__init__(*args, **kwargs)
             self._in_head, self._head_bytes, self._tail = True, 0, b""
 
-        def on_message_begin(self) -> None:
-            super().on_message_begin()
+        def on_message_complete(self) -> None:
+            # The next request on this connection starts a new head. (Not in on_message_begin: the
+            # parser calls it while parsing the very chunk that data_received has just counted.)
+            super().on_message_complete()
             self._in_head, self._head_bytes, self._tail = True, 0, b""
 
         def on_headers_complete(self) -> None:
@@ -120,12 +122,12 @@ def _protocol_class():
 
         def data_received(self, data: bytes) -> None:
             if self._in_head:
-                # Only the bytes up to the blank line that ends the head count: a client sends the head
-                # and the start of the body in one write. The last 3 bytes carry a CRLFCRLF split over reads.
-                seen = self._tail + data
-                end = seen.find(b"\r\n\r\n")
+                # Count the head only: the chunk that ends it ("\r\n\r\n", possibly split across two
+                # reads) usually carries the start of the body too, which is the upload's business.
+                buf = self._tail + data
+                end = buf.find(b"\r\n\r\n")
                 self._head_bytes += len(data) if end < 0 else max(0, end + 4 - len(self._tail))
-                self._tail = seen[-3:]
+                self._tail = buf[-3:]
                 if self._head_bytes > MAX_HEAD_BYTES + MAX_HEADER_BYTES:
                     self._reject()
                     return
