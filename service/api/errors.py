@@ -10,7 +10,6 @@ INGEST_STATUS = {
     "unknown_format": 415, "not_multipart": 415,
     "header_too_large": 431,
     "storage_unavailable": 503, "storage_full": 507,
-    "hidden_resubmission": 409,
 }
 
 
