@@ -66,9 +66,11 @@ CASES = [
     ("filename not utf-8", dict(parts=_upload_parts(filename=b"\xff\xfe.npy")), 422, "bad_filename"),
     ("path in filename is only its base name", dict(parts=_upload_parts(filename=b"../../etc/f.exe")), 415,
      "unknown_format"),
-    ("nul in method", dict(parts=_upload_parts(method=b"m\x00x")), 422, "bad_method"),
-    ("crlf in method", dict(parts=_upload_parts(method=b"m\r\nx")), 422, "bad_method"),
-    ("rtl override in method", dict(parts=_upload_parts(method="m\u202ex".encode())), 422, "bad_method"),
+    # method names: service.names holds the one rule once it is merged (code bad_method_name)
+    ("nul in method", dict(parts=_upload_parts(method=b"m\x00x")), 422, ("bad_method", "bad_method_name")),
+    ("crlf in method", dict(parts=_upload_parts(method=b"m\r\nx")), 422, ("bad_method", "bad_method_name")),
+    ("rtl override in method", dict(parts=_upload_parts(method="m\u202ex".encode())), 422,
+     ("bad_method", "bad_method_name")),
     ("boundary of 300 chars", dict(boundary="b" * 300), 400, "bad_content_type"),
     ("boundary of 71 chars", dict(boundary="b" * 71), 400, "bad_content_type"),
     ("200k-char content-type", dict(content_type="multipart/form-data; boundary=b0und4ry; x=" + "a" * 200_000), 431,
@@ -106,7 +108,7 @@ def test_malformed_upload_is_a_json_4xx_and_changes_nothing(api, case, kw, statu
     assert r.status_code == status, r.text[:500]
     assert r.headers["content-type"].startswith("application/json")
     err = r.json()["error"]
-    assert err["code"] == code and err["message"] and "hint" in err
+    assert err["code"] in ((code,) if isinstance(code, str) else code) and err["message"] and "hint" in err
     assert _state(api) == before == (0, 0, [])
 
 
