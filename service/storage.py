@@ -9,8 +9,9 @@ part headers of at most :data:`MAX_PART_HEADER_BYTES`, a boundary of at most 70 
 (RFC 2046), and a file name of at most 255 characters without control or bidi characters.
 A disk that is full or cannot be written answers 507 / 503 without naming any server path.
 
-Temp files of uploads that were killed mid-way are removed at service start
-(:func:`clean_tmp`); :func:`find_orphans` / :func:`remove_orphans` deal with stored files that
+A temp file carries an flock from creation until it is committed or discarded, so temp files of
+uploads that were killed mid-way (no lock: it died with the process) are removed at service start
+(:func:`clean_tmp`) while those of other live API processes are left alone; :func:`find_orphans` / :func:`remove_orphans` deal with stored files that
 no submission row points at.
 """
 from __future__ import annotations
@@ -19,7 +20,6 @@ import errno
 import hashlib
 import logging
 import os
-import time
 import unicodedata
 import uuid
 from dataclasses import dataclass, field
@@ -29,8 +29,11 @@ from typing import AsyncIterator
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from .ingest import IngestError, detect_format, suffix_of
+from .orphans import TMP_DIR, Orphans, clean_tmp, find_orphans, lock_in_use, remove_orphans
 
 log = logging.getLogger(__name__)
+__all__ = ["FILE_FIELD", "TMP_DIR", "Orphans", "ReceivedUpload", "UploadTooLarge", "check_filename", "clean_tmp",
+           "commit_upload", "find_orphans", "lock_in_use", "receive_upload", "remove_orphans", "storage_error"]
 
 FILE_FIELD = "field"
 MAX_FORM_FIELD_BYTES = 64 * 1024
@@ -41,7 +44,6 @@ MAX_PART_HEADER_BYTES = 8 * 1024
 MAX_BOUNDARY = 70              # RFC 2046
 MAX_CONTENT_TYPE = 1024
 MAX_FILENAME = 255
-TMP_DIR = ".tmp"
 _FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
 
@@ -70,12 +72,20 @@ class ReceivedUpload:
     size: int
     sha256: str
     fields: dict[str, str] = field(default_factory=dict)
+    lock_fd: int | None = field(default=None, repr=False)  # flock held while the temp file is in use
+
+    def release(self) -> None:
+        """Drop the in-use lock (after commit or discard); :func:`clean_tmp` may then remove a temp file."""
+        if self.lock_fd is not None:
+            os.close(self.lock_fd)
+            self.lock_fd = None
 
     def discard(self) -> None:
         try:
             self.path.unlink()
         except FileNotFoundError:
             pass
+        self.release()
 
 
 def check_filename(raw: bytes) -> str:
@@ -169,9 +179,10 @@ class _Receiver:
         try:
             self.tmp_dir.mkdir(parents=True, exist_ok=True)
             self._fh = open(path, "xb")
+            lock_fd = lock_in_use(path)
         except OSError as exc:
             raise storage_error(exc) from None
-        self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="")
+        self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="", lock_fd=lock_fd)
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
         if self._fh is not None:
@@ -232,7 +243,8 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
     boundary = _boundary(content_type)
     rx = _Receiver(tmp_dir, limit)
     try:
-        parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES)
+        parser = MultipartParser(boundary, rx.callbacks(), max_size=limit + MAX_FORM_FIELDS * MAX_FORM_FIELD_BYTES,
+                                 max_header_count=MAX_PART_HEADERS, max_header_size=MAX_PART_HEADER_BYTES)
         async for chunk in body:
             if chunk:
                 parser.write(chunk)
@@ -242,8 +254,6 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
         raise
     except Exception as exc:  # noqa: BLE001 - python-multipart raises several kinds on malformed bodies
         rx.abort()
-        if "max_size" in str(exc) or "exceed" in str(exc).lower():
-            raise UploadTooLarge(limit) from exc
         raise IngestError("bad_multipart", f"malformed multipart body: {str(exc)[:200]}",
                           "let curl or httpx build the form") from exc
     if rx._fh is not None:  # body ended inside the file part
@@ -266,85 +276,5 @@ def commit_upload(upload: ReceivedUpload, data_dir: Path, case_pk: int) -> Path:
     except OSError as exc:
         raise storage_error(exc) from None
     upload.path = dst
+    upload.release()
     return rel
-
-
-# -- leftovers -------------------------------------------------------------------
-
-TMP_GRACE_S = 60.0
-
-
-def clean_tmp(uploads_dir: Path, older_than_s: float = TMP_GRACE_S) -> int:
-    """Remove temp files of interrupted uploads under ``uploads_dir/.tmp``; returns how many.
-
-    Run at service start. Only files not written for ``older_than_s`` go: another API process
-    sharing the data dir may be receiving an upload right now (its file's mtime moves with every
-    chunk); a file left by a killed upload is older than that by the time anyone restarts."""
-    tmp = Path(uploads_dir) / TMP_DIR
-    if not tmp.is_dir():
-        return 0
-    now, n = time.time(), 0
-    for p in tmp.iterdir():
-        try:
-            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s:
-                p.unlink()
-                n += 1
-        except OSError as exc:
-            log.warning("could not remove a leftover upload temp file: %s", exc)
-    if n:
-        log.info("removed %d leftover upload temp file(s)", n)
-    return n
-
-
-@dataclass
-class Orphans:
-    """Files under uploads/ that no submission row points at, and temp files of interrupted uploads."""
-    stored: list[Path]
-    tmp: list[Path]
-    nbytes: int = 0  # their total size when found
-
-
-def find_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
-    """Orphans older than ``min_age_s`` (younger files may belong to an upload being committed right now).
-
-    Paths are absolute; the database is read through ``settings.database_url``."""
-    from sqlalchemy import select
-
-    from .db import make_engine, make_session_factory
-    from .models import Submission
-
-    root = Path(settings.data_dir)
-    engine = make_engine(settings.database_url)
-    try:
-        with make_session_factory(engine)() as s:
-            known = {os.path.normpath(p) for p in s.scalars(select(Submission.file_path))}
-    finally:
-        engine.dispose()
-    now, stored, tmp = time.time(), [], []
-    uploads = Path(settings.uploads_dir)
-    if uploads.is_dir():
-        for p in uploads.rglob("*"):
-            if not p.is_file() or now - p.stat().st_mtime < min_age_s:
-                continue
-            if p.parent.name == TMP_DIR and p.parent.parent == uploads:
-                tmp.append(p)
-            elif os.path.normpath(p.relative_to(root).as_posix()) not in known:
-                stored.append(p)
-    size = 0
-    for p in stored + tmp:
-        try:
-            size += p.stat().st_size
-        except FileNotFoundError:
-            pass
-    return Orphans(sorted(stored), sorted(tmp), size)
-
-
-def remove_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
-    """Delete what :func:`find_orphans` reports; returns what was removed."""
-    found = find_orphans(settings, min_age_s)
-    for p in found.stored + found.tmp:
-        try:
-            p.unlink()
-        except FileNotFoundError:
-            pass
-    return found
