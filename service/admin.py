@@ -41,6 +41,8 @@ def admin_command(args, settings: Settings | None = None) -> int:
             print("no case bundle registered", file=sys.stderr)
             return 1
         return 0
+    if cmd == "orphans":
+        return _orphans(args, settings)
     engine = make_engine(settings.database_url)
     try:
         with writing(make_session_factory(engine)()) as s:
@@ -69,3 +71,16 @@ def admin_command(args, settings: Settings | None = None) -> int:
     finally:
         engine.dispose()
     raise AssertionError(cmd)
+
+
+def _orphans(args, settings: Settings) -> int:
+    """Print the orphaned upload files (one path per line, relative to the data dir) and their total size."""
+    from .storage import find_orphans, remove_orphans
+
+    found = (remove_orphans if args.remove else find_orphans)(settings, min_age_s=args.min_age_s)
+    for p in found.stored + found.tmp:
+        print(p.relative_to(settings.data_dir))
+    verb = "removed" if args.remove else "found (use --remove to delete)"
+    print(f"{len(found.stored)} orphaned upload(s) and {len(found.tmp)} temp file(s), "
+          f"{found.nbytes / 2**20:.1f} MiB, {verb}", file=sys.stderr)
+    return 0

@@ -45,7 +45,7 @@ def register(sub) -> None:
                    help="Celery worker processes (default $PHYSREG_CELERY_CONCURRENCY or 1, the solo pool)")
     s.set_defaults(func=_worker)
 
-    s = sub.add_parser("admin", help="administration (create-team, import, release)")
+    s = sub.add_parser("admin", help="administration (create-team, import, release, orphans)")
     asub = s.add_subparsers(dest="admin_command", required=True)
     a = asub.add_parser("create-team", help="create a team and print its API token once")
     a.add_argument("name")
@@ -54,4 +54,8 @@ def register(sub) -> None:
     a = asub.add_parser("release", help="release (or hide) per-case scores of a hidden suite")
     a.add_argument("suite")
     a.add_argument("--hide", action="store_true")
+    a = asub.add_parser("orphans", help="report (or remove) upload files no submission points at, and "
+                                        "temp files of interrupted uploads")
+    a.add_argument("--remove", action="store_true", help="delete them (default: only report)")
+    a.add_argument("--min-age-s", type=float, default=3600.0, help="only files older than this")
     s.set_defaults(func=_admin)

@@ -52,24 +52,26 @@ def _remove_if_unused(p: Path) -> bool:
     return True
 
 
-def clean_tmp(uploads_dir: Path, older_than_s: float = 0.0) -> int:
-    """Remove temp files of interrupted uploads under ``uploads_dir/.tmp``; returns how many.
+def clean_tmp(uploads_dir: Path, older_than_s: float = 0.0) -> list[Path]:
+    """Remove temp files of interrupted uploads under ``uploads_dir/.tmp``; returns the removed paths.
 
     Run at service start. A file whose receiver is alive holds a lock and is left alone, so this
-    is safe while other API processes share the data dir; ``older_than_s`` adds an age condition."""
+    is safe while other API processes share the data dir; ``older_than_s`` adds an age condition
+    (``PHYSREG_TMP_GRACE_S`` at ``physreg serve``'s start, for receivers on other hosts of a shared dir)."""
     tmp = Path(uploads_dir) / TMP_DIR
     if not tmp.is_dir():
-        return 0
-    now, n = time.time(), 0
-    for p in tmp.iterdir():
+        return []
+    now, removed = time.time(), []
+    for p in sorted(tmp.iterdir()):
         try:
-            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s:
-                n += _remove_if_unused(p)
+            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s \
+                    and _remove_if_unused(p):
+                removed.append(p)
         except OSError as exc:
             log.warning("could not remove a leftover upload temp file: %s", exc)
-    if n:
-        log.info("removed %d leftover upload temp file(s)", n)
-    return n
+    if removed:
+        log.info("removed %d leftover upload temp file(s)", len(removed))
+    return removed
 
 
 @dataclass

@@ -44,23 +44,11 @@ def build_demo(settings: Settings) -> None:
         raise SystemExit(f"building the demo suite failed (exit {rc})")
 
 
-def clean_tmp(settings: Settings, now: float | None = None) -> list[Path]:
-    """Remove partial uploads left in ``uploads/.tmp`` by a killed server: files not modified for
-    ``tmp_grace_s`` (a live upload of another process sharing the data dir keeps writing to its file).
-    Returns the removed paths."""
-    tmp = settings.uploads_dir / ".tmp"
-    now = time.time() if now is None else now
-    removed = []
-    for p in sorted(tmp.iterdir()) if tmp.is_dir() else []:
-        try:
-            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= settings.tmp_grace_s:
-                size = p.stat().st_size
-                p.unlink()
-                removed.append(p)
-                log.info("removed partial upload %s (%d bytes)", p.name, size)
-        except FileNotFoundError:
-            continue
-    return removed
+def clean_tmp(settings: Settings) -> list[Path]:
+    """Partial uploads of a killed server: unlocked temp files not modified for ``tmp_grace_s``."""
+    from .storage import clean_tmp as clean_upload_tmp
+
+    return clean_upload_tmp(settings.uploads_dir, settings.tmp_grace_s)
 
 
 def prepare(settings: Settings, demo: bool = True) -> list[str]:

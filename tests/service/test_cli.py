@@ -73,3 +73,18 @@ def test_admin_migrates_only_a_schema_that_is_behind(data_dir, capsys):
     assert current == head and f"migrated to {head}" in err and "admin.db" in err  # names the database it wrote
     assert admin_command(argparse.Namespace(admin_command="create-team", name="b"), settings) == 0
     assert "migrated" not in capsys.readouterr().err
+
+
+def test_admin_orphans_reports_then_removes(fresh_db, data_dir, capsys):
+    url, factory = fresh_db
+    settings = make_settings(data_dir, url)
+    stray = settings.uploads_dir / "7" / "lost.npy"
+    stray.parent.mkdir(parents=True)
+    stray.write_bytes(b"x" * 2048)
+    args = argparse.Namespace(admin_command="orphans", remove=False, min_age_s=0.0)
+    assert admin_command(args, settings) == 0
+    out = capsys.readouterr()
+    assert "uploads/7/lost.npy" in out.out and "1 orphaned upload(s)" in out.err and stray.exists()
+    args.remove = True
+    assert admin_command(args, settings) == 0
+    assert "removed" in capsys.readouterr().err and not stray.exists()

@@ -56,12 +56,12 @@ def test_service_start_removes_temp_files_no_live_receiver_holds(db, settings):
         with TestClient(create_app(settings, session_factory=db)) as c:
             assert c.get("/healthz").status_code == 200
         assert not killed.exists() and live.exists()
-        assert clean_tmp(settings.uploads_dir) == 0 and live.exists()
+        assert clean_tmp(settings.uploads_dir) == [] and live.exists()
         with pytest.raises(BlockingIOError):
             lock_in_use(live)
     finally:
         os.close(fd)
-    assert clean_tmp(settings.uploads_dir) == 1 and not live.exists()
+    assert clean_tmp(settings.uploads_dir) == [live] and not live.exists()
 
 
 def test_a_received_upload_is_locked_until_committed_or_discarded(tmp_path):
@@ -70,7 +70,7 @@ def test_a_received_upload_is_locked_until_committed_or_discarded(tmp_path):
     for finish in ("commit", "discard"):
         body, _ = _body(1)
         up = asyncio.run(receive_upload(CT, body, tmp_path / "uploads" / ".tmp", limit=4 << 20))
-        assert in_use(up.path) and clean_tmp(tmp_path / "uploads") == 0 and up.path.exists()
+        assert in_use(up.path) and clean_tmp(tmp_path / "uploads") == [] and up.path.exists()
         if finish == "commit":
             commit_upload(up, tmp_path, case_pk=1)
             assert up.path.exists() and not in_use(up.path)
