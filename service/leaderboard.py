@@ -24,10 +24,14 @@ PERFECT = "perfect (truth inverse)"
 CONTEXT_METRICS = ("truth_disp",)  # statistics of the truth itself: never aggregated for a hidden suite
 CSV_COLUMNS = ("rank", "kind", "team", "method", "mean", "std", "display", "cases_scored", "cases_missing",
                "mean_runtime_s", "truth_uncertainty_mm")
+COVERAGE_RULE = ("only methods scored on every case of the view are ranked; the identity and perfect rows are "
+                 "over all of the view's cases")
+IDENTITY = "identity (zero field)"
 UNCERTAINTY_NOTE = ("differences smaller than the truth uncertainty ({u:.3g} mm, the mean over these cases of "
                     "each case's truth_uncertainty_mm) are not significant")
 
-__all__ = ["BoardCache", "LeaderboardError", "Query", "build", "to_csv", "parse_metric", "fmt", "PERFECT"]
+__all__ = ["BoardCache", "LeaderboardError", "Query", "build", "to_csv", "parse_metric", "fmt", "PERFECT",
+           "IDENTITY", "COVERAGE_RULE", "known_regions"]
 
 
 class LeaderboardError(ValueError):
@@ -73,7 +77,8 @@ def _agg(values: list[float]) -> tuple[float | None, float | None]:
     if not values:
         return None, None
     a = np.asarray(values, dtype=np.float64)
-    return float(a.mean()), float(a.std())  # population std across cases
+    # population std across cases; over one case there is no spread to show
+    return float(a.mean()), (float(a.std()) if a.size > 1 else None)
 
 
 def suite_case_count(session: Session, suite_id: int) -> int:
@@ -143,9 +148,10 @@ def _method_row(mid: int, m: dict, cases: list[Case], hidden: bool, per_case: bo
                 done_at=str(m["done_at"] or ""))
 
 
-def _rank(rows: list[dict], better: str) -> None:
-    """Complete methods first, then by the metric's better direction; equal keys share a rank.
-    Rows without a value are listed, unranked."""
+def _rank(rows: list[dict], better: str, ranked: bool = True) -> None:
+    """Methods scored on every case of the view are ranked, by the metric's better direction (equal
+    values share a rank). Methods with missing cases are listed after them, unranked: a mean over
+    other cases is not comparable (COVERAGE_RULE). Context quantities (``ranked=False``) rank nothing."""
     def key(r):
         m = r["mean"]
         return (m is None, r["cases_missing"], (m if better == "lower" else -m) if m is not None else 0.0)
@@ -155,7 +161,12 @@ def _rank(rows: list[dict], better: str) -> None:
     for i, r in enumerate(rows, 1):
         if key(r) != prev:
             rank, prev = i, key(r)
-        r["rank"] = rank if r["mean"] is not None else None
+        r["rank"] = rank if ranked and r["mean"] is not None and r["cases_missing"] == 0 else None
+
+
+def known_regions(cases: list[Case]) -> list[str]:
+    """Regions scored on these cases: those of their truth self-scores (every scored region has one)."""
+    return sorted({r for c in cases for r in (c.truth_self_score or {})})
 
 
 def build(session: Session, q: Query) -> dict:
@@ -166,6 +177,10 @@ def build(session: Session, q: Query) -> dict:
     if stat not in STATS:
         raise LeaderboardError("unknown_stat", f"unknown stat {stat!r}", "one of: " + ", ".join(STATS))
     suite, cases = _suite_and_cases(session, q, metric)
+    regions = known_regions(cases)
+    if cases and regions and q.region not in regions:
+        raise LeaderboardError("unknown_region", f"suite {suite.name} has no scored region {q.region!r}",
+                               "one of: " + ", ".join(regions))
     hidden = not suite.per_case_scores_visible
     better, unit = METRICS[metric].better, METRICS[metric].unit
     step = ladder.step_for(unit) if hidden else None
@@ -173,18 +188,53 @@ def build(session: Session, q: Query) -> dict:
             for mid, m in _method_scores(session, cases, q.region, metric, stat).items()]
     if hidden:
         ladder.release(rows, better, step)
-    _rank(rows, better)
+    _rank(rows, better, ranked=metric not in CONTEXT_METRICS)
     for r in rows:
         r.pop("method_id"), r.pop("done_at")
-    perfect = _perfect_row(cases, q.region, metric, stat, q.per_case, step)
+    fixed = [r for r in (_perfect_row(cases, q.region, metric, stat, q.per_case, step),
+                         None if hidden else _identity_row(session, cases, q.region, metric, stat, q.per_case))
+             if r is not None]
     uncertainty = _uncertainty(cases, q.region, unit, step)
-    for r in ([perfect] if perfect else []) + rows:
+    for r in fixed + rows:
         r["truth_uncertainty_mm"] = uncertainty
     return dict(suite=suite.name, region=q.region, metric=metric, stat=stat, unit=unit, better=better,
                 split=q.split, load_kind=q.load_kind, n_cases=len(cases), per_case_visible=not hidden,
-                ladder_step=step, truth_uncertainty_mm=uncertainty,
+                ladder_step=step, truth_uncertainty_mm=uncertainty, coverage_rule=COVERAGE_RULE,
+                ranked=metric not in CONTEXT_METRICS, regions=regions,
                 uncertainty_note=UNCERTAINTY_NOTE.format(u=uncertainty) if uncertainty is not None else None,
-                rows=([perfect] if perfect else []) + rows)
+                rows=fixed + rows)
+
+
+# The zero field's score is known exactly from the truth: eps(x) = |u(x)|, the truth_disp statistics;
+# eps_rel = 1 at every voxel; no fold and det J = 1 everywhere.
+_IDENTITY_EXACT = {"eps_rel": 1.0, "eps_rel_robust": 1.0, "fold_fraction": 0.0, "sdlogj": 0.0}
+
+
+def _identity_row(session: Session, cases: list[Case], region: str, metric: str, stat: str,
+                  per_case: bool) -> dict | None:
+    """The built-in identity row (public or released suites): what doing nothing scores, per case.
+
+    ``eps_abs`` of the zero field is ``|u|``: its statistics are the truth_disp record that every score
+    of the case carries (the same region mask), so cases no method was scored on yet are missing."""
+    if not cases or metric not in ("eps_abs", *_IDENTITY_EXACT):
+        return None
+    if metric in _IDENTITY_EXACT:
+        if stat != "mean":
+            return None
+        per = {c.case_id: _IDENTITY_EXACT[metric] for c in cases}
+    else:
+        got = dict(session.execute(
+            select(LatestScore.case_id, func.max(getattr(LatestScore, stat)))
+            .where(LatestScore.case_id.in_([c.id for c in cases]), LatestScore.region == region,
+                   LatestScore.metric == "truth_disp").group_by(LatestScore.case_id)).all())
+        per = {c.case_id: got.get(c.id) for c in cases}
+    vals = [v for v in per.values() if v is not None]
+    if not vals:
+        return None
+    mean, std = _agg(vals)
+    return dict(rank=None, kind="identity", team=None, method=IDENTITY, mean=mean, std=std, display=fmt(mean, std),
+                cases_scored=len(vals), cases_missing=len(cases) - len(vals), mean_runtime_s=0.0,
+                cases=per if per_case else None)
 
 
 def _uncertainty(cases: list[Case], region: str, unit: str, step: float | None) -> float | None:

@@ -158,7 +158,9 @@ class SubmissionPublic(BaseModel):
 
 class LeaderboardRow(BaseModel):
     rank: int | None
-    kind: Literal["method", "perfect"]
+    kind: Literal["method", "perfect", "identity"] = Field(description="method: a submitted method; perfect: the "
+                                                           "truth's own inverse (the resolution floor); identity: "
+                                                           "the zero field, computed from the truth")
     team: str | None
     method: str
     mean: float | None
@@ -197,6 +199,9 @@ class Leaderboard(BaseModel):
     truth_uncertainty_mm: float | None = Field(None, description="mean over the cases of their truth_uncertainty_mm "
                                                "for this region (mm metrics only; absent if a case lacks it)")
     uncertainty_note: str | None = None
+    coverage_rule: str = Field("", description="which rows are ranked")
+    ranked: bool = Field(True, description="false for context quantities (truth_disp): listed, never ranked")
+    regions: list[str] = Field(default_factory=list, description="the suite's scored regions")
     rows: list[LeaderboardRow]
 
 

@@ -8,7 +8,7 @@ import pytest
 from starlette.routing import Route
 
 from service import crud
-from service.leaderboard import PERFECT
+from service.leaderboard import IDENTITY, PERFECT
 from solver.fields import norm
 from solver.bundle import read_bundle
 
@@ -32,6 +32,11 @@ def _board(api, **params):
     return r.json()
 
 
+def _methods(board) -> list[dict]:
+    """The submitted methods' rows (not the built-in perfect and identity rows)."""
+    return [r for r in board["rows"] if r["kind"] == "method"]
+
+
 def _settled_board(api, **params):
     """The board once the cache has caught up with this process's latest scores (no debounce wait:
     the first read serves the stale entry and refreshes it, the second reads the refreshed one)."""
@@ -51,10 +56,15 @@ def test_ranks_aggregates_and_exports(api, suite):
 
     b = _board(api)
     assert b["n_cases"] == 2 and b["unit"] == "mm" and b["better"] == "lower"
-    perfect, *rows = b["rows"]
+    perfect, identity, *rows = b["rows"]
     assert perfect["kind"] == "perfect" and perfect["method"] == PERFECT and perfect["rank"] is None
+    # coverage rule: "partial" (one of two cases) is listed after the complete methods, unranked
     assert [(r["method"], r["rank"], r["cases_scored"], r["cases_missing"]) for r in rows] == [
-        ("exact", 1, 2, 0), ("zero", 2, 2, 0), ("partial", 3, 1, 1)]
+        ("exact", 1, 2, 0), ("zero", 2, 2, 0), ("partial", None, 1, 1)]
+    # the built-in identity row, computed from the truth, equals what an uploaded zero field scores
+    assert identity["kind"] == "identity" and identity["method"] == IDENTITY and identity["rank"] is None
+    assert identity["mean"] == pytest.approx(rows[1]["mean"], rel=1e-9)
+    assert identity["std"] == pytest.approx(rows[1]["std"], rel=1e-9)
     # the zero field scores mean |u| per case; the aggregate is their mean and (population) std
     per_case = []
     for p in (c1, c2):
@@ -82,18 +92,19 @@ def test_ranks_aggregates_and_exports(api, suite):
     # filters
     assert _board(api, split="train")["n_cases"] == 1
     only_p = _board(api, load_kind="pressure")
-    assert only_p["n_cases"] == 1 and [r["method"] for r in only_p["rows"][1:]] == ["exact", "zero"]
+    assert only_p["n_cases"] == 1 and [r["method"] for r in _methods(only_p)] == ["exact", "zero"]
 
     # CSV carries the same rows
     r = api.client.get("/api/v1/leaderboard", params={"suite": "s", "format": "csv"})
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
     got = list(csv.DictReader(io.StringIO(r.text)))
     assert [g["method"] for g in got] == [x["method"] for x in b["rows"]]
-    assert float(got[1]["mean"]) == pytest.approx(rows[0]["mean"])
+    assert float(got[2]["mean"]) == pytest.approx(rows[0]["mean"])
+    assert got[1]["kind"] == "identity" and float(got[1]["mean"]) == pytest.approx(identity["mean"])
 
     # per-case values on a public suite
     pc = _board(api, per_case="true")
-    assert set(pc["rows"][1]["cases"]) == {"c1", "c2"}
+    assert set(_methods(pc)[0]["cases"]) == {"c1", "c2"}
 
     for bad, code in (({"metric": "nope"}, 422), ({"suite": "nope"}, 404)):
         r = api.client.get("/api/v1/leaderboard", params={"suite": "s", **bad})
@@ -105,7 +116,8 @@ def test_latest_submission_per_method_and_case_counts(api, suite):
     api.upload("c1", np.zeros_like(truth_inverse(c1)), method="m")
     api.upload("c1", truth_inverse(c1), method="m")
     _score_all(api)
-    perfect, m = _board(api, split="train")["rows"]
+    b = _board(api, split="train")
+    perfect, m = b["rows"][0], _methods(b)[0]
     assert m["cases_scored"] == 1 and m["mean"] == pytest.approx(perfect["mean"], abs=1e-6)
 
 
@@ -260,7 +272,7 @@ def test_new_scores_refresh_the_cache_debounced(api, suite):
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # within debounce_s: the old board
     time.sleep(1.05)
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # stale, refreshed after the response
-    assert [r["method"] for r in _board(api)["rows"]] == [PERFECT, "m"]
+    assert [r["method"] for r in _board(api)["rows"]] == [PERFECT, IDENTITY, "m"]
 
 
 def test_hidden_suite_withholds_aggregates_over_a_subset_of_cases(api, data_dir):
@@ -290,15 +302,15 @@ def test_stale_entry_is_served_then_refreshed(api, suite):
     api.client.app.state.board_cache.ttl_s = 0.2
     api.upload("c1", truth_inverse(c1), method="m")
     _score_all(api)
-    before = _board(api)["rows"][1]["mean"]
+    before = _methods(_board(api))[0]["mean"]
     with api.factory() as s:  # bypasses the generation counter, as a Celery worker's write would
         s.execute(update(LatestScore).where(LatestScore.metric == "eps_abs", LatestScore.region == "domain")
                   .values(mean=7.0))
         s.commit()
-    assert _board(api)["rows"][1]["mean"] == before  # fresh cache entry
+    assert _methods(_board(api))[0]["mean"] == before  # fresh cache entry
     time.sleep(0.3)
-    assert _board(api)["rows"][1]["mean"] == before  # stale: served once more, refreshed after the response
-    assert _board(api)["rows"][1]["mean"] == pytest.approx(7.0)
+    assert _methods(_board(api))[0]["mean"] == before  # stale: served once more, refreshed after the response
+    assert _methods(_board(api))[0]["mean"] == pytest.approx(7.0)
 
 
 def test_fast_path_answers_exactly_as_the_route(api, suite, db):
