@@ -174,11 +174,13 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
     method to one case cannot both pass. A failed submission (refused field) does not use the slot.
     Raises IngestError 409 ``hidden_resubmission``. README "Hidden-suite policy" says why.
     """
+    # The write comes first, before any read: on SQLite a deferred transaction that reads and then
+    # writes fails at once if another connection wrote in between (SQLITE_BUSY_SNAPSHOT).
+    session.execute(update(Method).where(Method.id == method.id).values(name=Method.name)
+                    .execution_options(synchronize_session=False))
     suite = session.get(Suite, case.suite_id)
     if suite.per_case_scores_visible:
         return
-    session.execute(update(Method).where(Method.id == method.id).values(name=Method.name)
-                    .execution_options(synchronize_session=False))
     taken = session.scalar(select(Submission.sha256).where(
         Submission.method_id == method.id, Submission.case_id == case.id, Submission.status != "failed").limit(1))
     if taken is not None and taken != sha256:
