@@ -99,7 +99,7 @@ def mixed_load(url: str, token: str, files: list[tuple[str, Path]], duration_s: 
     return {"readers": readers, "duration_s": wall, "requests": int(a.size), "requests_per_s": a.size / wall,
             "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
             "errors": errors[0], "uploads": len(uploaded), "upload_errors": upload_errors,
-            "uploads_scored": sum(d["status"] == "scored" for d in done.values())}
+            "uploads_scored": sum(d["status"] == "scored" for d in done.values()), "latencies_s": lat}
 
 
 def _rows(db: Path, sql: str, *args) -> list[tuple]:
@@ -107,8 +107,9 @@ def _rows(db: Path, sql: str, *args) -> list[tuple]:
         return con.execute(sql, args).fetchall()
 
 
-def grow(db: Path, n_submissions: int, n_methods: int = 50) -> dict:
-    """Insert ``n_submissions`` scored submissions (rounds over methods x cases) with real score rows."""
+def grow(db: Path, n_submissions: int, n_methods: int = 0) -> dict:
+    """Insert ``n_submissions`` scored submissions with real score rows: rounds of resubmissions over
+    the existing methods x cases (history grows, the board does not), plus ``n_methods`` new methods."""
     now = datetime.now(timezone.utc).replace(tzinfo=None).isoformat(sep=" ")
     with sqlite3.connect(db) as con:
         template_sid = con.execute("SELECT MIN(id) FROM submissions WHERE status = 'scored'").fetchone()[0]
@@ -116,14 +117,14 @@ def grow(db: Path, n_submissions: int, n_methods: int = 50) -> dict:
                                (template_sid,)).fetchall()
         team = con.execute("SELECT team_id FROM methods LIMIT 1").fetchone()[0]
         cases = [r[0] for r in con.execute("SELECT id FROM cases ORDER BY id")]
-        mids = []
+        mids = [r[0] for r in con.execute("SELECT id FROM methods ORDER BY id")]
         for m in range(n_methods):
             cur = con.execute("INSERT INTO methods (team_id, name, description, url, version, parameters, created_at) "
                               "VALUES (?, ?, '', '', '', '{}', ?)", (team, f"grown-{m}", now))
             mids.append(cur.lastrowid)
         rng = np.random.default_rng(0)
         for n in range(n_submissions):
-            mid, cpk = mids[n % n_methods], cases[(n // n_methods) % len(cases)]
+            mid, cpk = mids[n % len(mids)], cases[(n // len(mids)) % len(cases)]
             cur = con.execute(
                 "INSERT INTO submissions (method_id, case_id, file_path, filename, size_bytes, sha256, format, "
                 "convention, frame, units, runtime_s, status, warnings, attempts, created_at, started_at, finished_at) "
@@ -171,58 +172,88 @@ def query_ms(db: Path, repeats: int = 20) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _seed(env: dict, tmp: Path, token: str, bundles: dict) -> None:
+    """Three methods uploaded over HTTP to every case and scored (the fresh database)."""
     import httpx
 
+    with Server(env, tmp / "server-seed.log") as srv, httpx.Client(timeout=60) as c:
+        ids = []
+        for m in range(3):
+            for cid, b in bundles.items():
+                fp = tmp / f"seed-{m}-{cid}.npy"
+                np.save(fp, (b.inverse + np.float32(0.05 * m)).astype(np.float32))
+                ids.append(upload(c, srv.url, token, cid, fp, f"seed-{m}")[1]["id"])
+        _wait_scored(c, srv.url, ids, timeout_s=300)
+
+
+def _summary(windows: list[dict], lat: list[float], rows_after: dict) -> dict:
+    a = np.asarray(lat) * 1000.0
+    wall = sum(w["duration_s"] for w in windows)
+    return {"requests": int(a.size), "requests_per_s": a.size / wall, "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
+            "errors": sum(w["errors"] for w in windows), "uploads": sum(w["uploads"] for w in windows),
+            "uploads_scored": sum(w["uploads_scored"] for w in windows),
+            "upload_errors": [e for w in windows for e in w["upload_errors"]], "rows_after": rows_after,
+            "windows_p99_ms": [w["p99_ms"] for w in windows]}
+
+
+def main(argv: list[str] | None = None) -> dict:
     from solver.bundle import write_bundle
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/leaderboard_growth.json")
-    p.add_argument("--submissions", type=int, default=2500, help="scored submissions inserted for the grown phase")
-    p.add_argument("--duration", type=float, default=15.0, help="seconds of mixed load per phase")
+    p.add_argument("--submissions", type=int, default=2500, help="scored submissions inserted for the grown database")
+    p.add_argument("--duration", type=float, default=15.0, help="seconds of mixed load per database")
+    p.add_argument("--rounds", type=int, default=5, help="alternating windows per database (same machine noise)")
     p.add_argument("--readers", type=int, default=4)
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)
     results: dict = {"config": vars(args), "cpu_count": os.cpu_count(), "loadavg_at_start": os.getloadavg(),
-                     "case_size": SIZE, "cases": N_CASES, "views": VIEWS}
+                     "case_size": SIZE, "cases": N_CASES, "views": VIEWS,
+                     "design": "two servers up at once, fresh and grown database; the load alternates between "
+                               "them in windows, so both see the same machine noise"}
     with tempfile.TemporaryDirectory(prefix="physreg-growth-") as tmp:
         tmp = Path(tmp)
-        data = tmp / "data"
-        db = data / "physreg.db"
-        env = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{db}", "PHYSREG_BROKER_URL": "",
-               "PHYSREG_SUBMISSIONS_PER_DAY": "0", "PHYSREG_TEAM_SUBMISSIONS_PER_DAY": "0", "PHYSREG_ACCESS_LOG": "0"}
+        envs, dbs = {}, {}
+        for name in ("fresh", "grown"):
+            data = tmp / name
+            dbs[name] = data / "physreg.db"
+            envs[name] = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{dbs[name]}",
+                          "PHYSREG_BROKER_URL": "", "PHYSREG_SUBMISSIONS_PER_DAY": "0",
+                          "PHYSREG_TEAM_SUBMISSIONS_PER_DAY": "0", "PHYSREG_ACCESS_LOG": "0"}
         bundles = {}
         for k in range(N_CASES):
             cid = f"growth-{k}"
             bundles[cid] = make_case(SIZE, cid, SUITE, "public")
-            write_bundle(data / "cases" / SUITE / f"{cid}.h5", bundles[cid])
-        token = _cli(env, "admin", "create-team", "growth").splitlines()[-1]
-        files = []
-        for n in range(400):  # the writer's uploads: distinct small fields, round robin over the cases
+            write_bundle(tmp / "fresh" / "cases" / SUITE / f"{cid}.h5", bundles[cid])
+        token = _cli(envs["fresh"], "admin", "create-team", "growth").splitlines()[-1]
+        _seed(envs["fresh"], tmp, token, bundles)
+        shutil.copytree(tmp / "fresh", tmp / "grown")
+        results["fresh_rows"] = counts(dbs["fresh"])
+        results["grown_rows"] = grow(dbs["grown"], args.submissions)
+        results["query_ms_grown"] = query_ms(dbs["grown"])
+        files = {name: [] for name in envs}
+        for n in range(400):  # the writers' uploads: distinct small fields, round robin over the cases
             cid = f"growth-{n % N_CASES}"
             fp = tmp / f"load-{n}.npy"
             np.save(fp, (bundles[cid].inverse + np.float32(1e-4 * (n + 1))).astype(np.float32))
-            files.append((cid, fp))
-        for phase in ("fresh", "grown"):
-            if phase == "grown":
-                results["grown_rows"] = grow(db, args.submissions)
-                results["query_ms_grown"] = query_ms(db)
-            with Server(env, tmp / f"server-{phase}.log") as srv:
-                if phase == "fresh":
-                    with httpx.Client(timeout=60) as c:
-                        ids = []
-                        for m in range(3):
-                            for cid, b in bundles.items():
-                                fp = tmp / f"seed-{m}-{cid}.npy"
-                                np.save(fp, (b.inverse + np.float32(0.05 * m)).astype(np.float32))
-                                ids.append(upload(c, srv.url, token, cid, fp, f"seed-{m}")[1]["id"])
-                        _wait_scored(c, srv.url, ids, timeout_s=300)
-                    results["fresh_rows"] = counts(db)
-                load_files = files[:200] if phase == "fresh" else files[200:]
-                results[phase] = mixed_load(srv.url, token, load_files, args.duration, args.readers)
-            results[phase]["rows_after"] = counts(db)
-            log.info("%s: %s", phase, results[phase])
+            files["fresh" if n % 2 == 0 else "grown"].append((cid, fp))
+        window = args.duration / args.rounds
+        with Server(envs["fresh"], tmp / "server-fresh.log") as fresh, \
+                Server(envs["grown"], tmp / "server-grown.log") as grown:
+            servers = {"fresh": fresh, "grown": grown}
+            windows = {name: [] for name in servers}
+            lat = {name: [] for name in servers}
+            for r in range(args.rounds):
+                for name in (("fresh", "grown") if r % 2 == 0 else ("grown", "fresh")):
+                    chunk = files[name][r * 40:(r + 1) * 40]
+                    w = mixed_load(servers[name].url, token, chunk, window, args.readers)
+                    lat[name] += w.pop("latencies_s")
+                    windows[name].append(w)
+                    log.info("round %d %s: p99 %.1f ms, %.0f req/s", r, name, w["p99_ms"], w["requests_per_s"])
+        for name in servers:
+            results[name] = _summary(windows[name], lat[name], counts(dbs[name]))
         logs = Path(args.out).with_suffix(".logs")
         logs.mkdir(parents=True, exist_ok=True)
         for f in tmp.glob("server-*.log"):
@@ -231,7 +262,8 @@ def main(argv: list[str] | None = None) -> dict:
     results["side_by_side"] = {"score_rows": [f["rows_after"]["scores"], g["rows_after"]["scores"]],
                                "p99_ms": [f["p99_ms"], g["p99_ms"]], "p50_ms": [f["p50_ms"], g["p50_ms"]],
                                "requests_per_s": [f["requests_per_s"], g["requests_per_s"]],
-                               "p99_grown_over_fresh": g["p99_ms"] / f["p99_ms"]}
+                               "p99_grown_over_fresh": g["p99_ms"] / f["p99_ms"],
+                               "board_query_ms_grown": {k: v["median_ms"] for k, v in results["query_ms_grown"].items()}}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2, default=str))

@@ -86,6 +86,11 @@ class BoardCache:
             self._refreshing.add(key)
             return True
 
+    def refreshing(self) -> bool:
+        """Whether any background refresh is running."""
+        with self._lock:
+            return bool(self._refreshing)
+
     def end_refresh(self, key) -> None:
         with self._lock:
             self._refreshing.discard(key)

@@ -12,7 +12,7 @@ from service.leaderboard import PERFECT
 from solver.fields import norm
 from solver.bundle import read_bundle
 
-from .conftest import new_team, register, truth_inverse, write_case
+from .conftest import new_team, register, truth_inverse, wait_for, write_case
 from .test_api import _score_all
 
 
@@ -37,6 +37,8 @@ def _settled_board(api, **params):
     the first read serves the stale entry and refreshes it, the second reads the refreshed one)."""
     api.client.app.state.board_cache.debounce_s = 0.0
     api.client.get("/api/v1/leaderboard", params={"suite": "s", **params})
+    cache = api.client.app.state.board_cache
+    wait_for(lambda: not cache.refreshing(), timeout=10)
     return _board(api, **params)
 
 
@@ -259,8 +261,8 @@ def test_new_scores_refresh_the_cache_debounced(api, suite):
     _score_all(api)
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # within debounce_s: the old board
     time.sleep(1.05)
-    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # stale, refreshed after the response
-    assert [r["method"] for r in _board(api)["rows"]] == [PERFECT, "m"]
+    assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # stale, refreshed in the background
+    wait_for(lambda: [r["method"] for r in _board(api)["rows"]] == [PERFECT, "m"], timeout=10)
 
 
 def test_hidden_suite_withholds_aggregates_over_a_subset_of_cases(api, data_dir):
@@ -297,8 +299,8 @@ def test_stale_entry_is_served_then_refreshed(api, suite):
         s.commit()
     assert _board(api)["rows"][1]["mean"] == before  # fresh cache entry
     time.sleep(0.3)
-    assert _board(api)["rows"][1]["mean"] == before  # stale: served once more, refreshed after the response
-    assert _board(api)["rows"][1]["mean"] == pytest.approx(7.0)
+    assert _board(api)["rows"][1]["mean"] == before  # stale: served once more, refreshed in the background
+    wait_for(lambda: _board(api)["rows"][1]["mean"] == pytest.approx(7.0), timeout=10)
 
 
 def test_fast_path_answers_exactly_as_the_route(api, suite, db):
