@@ -89,8 +89,7 @@ def set_release(session: Session, suite: Suite, released: bool) -> Suite:
     The caller commits. Every process's cached responses about the suite are refused from then on,
     whatever their age, because each serve compares the generation stored with them to this one.
     """
-    suite.released = released
-    suite.generation = (suite.generation or 0) + 1
+    suite.released = released  # models._visibility_changed bumps suite.generation if this changes it
     session.flush()
     return suite
 
@@ -146,9 +145,8 @@ def register_bundle(session: Session, path: str | Path) -> Case:
         case.path = str(path)
         for k, v in meta.items():
             setattr(case, k, v)
-    if meta["visibility"] == "hidden" and suite.visibility != "hidden":
-        suite.visibility = "hidden"
-        suite.generation = (suite.generation or 0) + 1  # cached public views of it are now wrong
+    if meta["visibility"] == "hidden":
+        suite.visibility = "hidden"  # a change bumps suite.generation: cached public views of it are wrong now
     session.flush()
     return case
 

@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from sqlalchemy import JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, Index
+from sqlalchemy import (JSON, BigInteger, Boolean, DateTime, Float, ForeignKey, Index, Integer, String, Text,
+                        UniqueConstraint, event)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 STATUSES = ("queued", "scoring", "scored", "failed")
@@ -59,6 +60,15 @@ class Suite(Base):
     @property
     def per_case_scores_visible(self) -> bool:
         return self.visibility == "public" or self.released
+
+
+@event.listens_for(Suite.released, "set")
+@event.listens_for(Suite.visibility, "set")
+def _visibility_changed(suite: Suite, value, old, _initiator) -> None:
+    """Any ORM change of ``released`` or ``visibility`` (crud.set_release, register_bundle, the admin
+    CLI setting the attribute itself) is a generation change. Bulk UPDATE statements bypass this."""
+    if value != old:  # on a new suite, old is NO_VALUE: a harmless bump before its first flush
+        suite.generation = (suite.generation or 0) + 1
 
 
 class Case(Base):

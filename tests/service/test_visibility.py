@@ -109,7 +109,11 @@ def test_release_and_hide_bump_the_generation(api, hidden2):
     with api.factory() as s:
         g0 = crud.suite_generation(s, "hv")
     _set_release(api, True)
+    _set_release(api, True)  # no change, no bump
     _set_release(api, False)
     with api.factory() as s:
         assert crud.suite_generation(s, "hv") == g0 + 2
         assert crud.suite_generation(s, "nope") is None
+        crud.get_suite(s, "hv").released = True  # as service/admin.py sets it: still a generation change
+        s.commit()
+        assert crud.suite_generation(s, "hv") == g0 + 3
