@@ -117,3 +117,47 @@ def test_release_and_hide_bump_the_generation(api, hidden2):
         crud.get_suite(s, "hv").released = True  # as service/admin.py sets it: still a generation change
         s.commit()
         assert crud.suite_generation(s, "hv") == g0 + 3
+
+
+def test_admin_cli_hide_refuses_the_cached_per_case_board(fresh_db, data_dir):
+    """``physreg admin release --hide`` (service.admin, its own engine, as from another process)
+    against a server that has the per-case board cached: the next request is refused."""
+    import argparse
+
+    from fastapi.testclient import TestClient
+
+    from service.admin import admin_command
+    from service.app import create_app
+
+    from .conftest import make_settings, new_team
+
+    url, factory = fresh_db
+    settings = make_settings(data_dir, url)
+    p = write_case(data_dir, "cli1", "hc", visibility="hidden")
+    register(factory, p)
+    with factory() as s:
+        crud.set_release(s, crud.get_suite(s, "hc"), True)
+        s.commit()
+    token = new_team(factory)
+    with TestClient(create_app(settings, session_factory=factory)) as client:
+        r = client.post("/api/v1/cases/cli1/submissions", headers={"Authorization": f"Bearer {token}"},
+                        files={"field": ("f.npy", _npy(truth_inverse(p)), "application/octet-stream")},
+                        data={"method": "m"})
+        assert r.status_code == 202, r.text
+        from service.scoring import TruthCache, process_submission
+
+        process_submission(r.json()["id"], factory, settings, cache=TruthCache(1))
+        params = {"suite": "hc", "per_case": "true"}
+        for _ in range(2):
+            assert client.get("/api/v1/leaderboard", params=params).status_code == 200
+        assert admin_command(argparse.Namespace(admin_command="release", suite="hc", hide=True), settings) == 0
+        for _ in range(2):
+            assert client.get("/api/v1/leaderboard", params=params).status_code == 403
+
+
+def _npy(a) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
