@@ -103,6 +103,7 @@ def test_hide_takes_effect_on_the_next_request(api, hidden2, monkeypatch, refres
     board = api.client.get("/api/v1/leaderboard", params={"suite": "hv"}).json()
     assert board["per_case_visible"] is False and board["ladder_step"] == 0.01
     assert all(r["std"] is None for r in board["rows"])
+    assert "rounded to 0.01" in api.client.get("/leaderboard/hv").text
 
 
 def test_release_and_hide_bump_the_generation(api, hidden2):
