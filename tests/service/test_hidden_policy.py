@@ -103,3 +103,23 @@ def test_differential_probe_recovers_nothing(api, hidden5):
 def _assert_not_recovered(recovered: dict, true: dict) -> None:
     for cid, v in recovered.items():
         assert v is None or abs(v - true[cid]) > 0.05, (cid, v, true[cid])
+
+
+def _rows(*specs):
+    return [dict(team=t, mean=v, done_at=i, method_id=i, std=0.1, display="") for i, (t, v) in enumerate(specs)]
+
+
+def test_ladder_releases_only_improvements_beyond_the_step_rounded():
+    from service.ladder import release, round_to
+
+    rows = _rows(("a", 1.2345), ("a", 1.2300), ("a", 1.2100), ("a", 5.0), ("b", 3.0), ("a", None), ("a", 1.1951))
+    release(rows, "lower", 0.01)
+    # 1.2300 is not below 1.23 - 0.01; 1.21 is; 1.1951 is below 1.21 - 0.01 (team b has its own ladder)
+    assert [r["mean"] for r in rows] == [1.23, None, 1.21, None, 3.0, None, 1.2]
+    assert all(r["std"] is None for r in rows)
+    assert "not better" in rows[1]["display"] and rows[2]["display"] == "1.21"
+    higher = _rows(("a", 0.9001), ("a", 0.9005), ("a", 0.9021))
+    release(higher, "higher", 0.001)
+    assert [r["mean"] for r in higher] == [0.9, None, 0.902]
+    for v in np.random.default_rng(1).uniform(-50, 50, 200):
+        assert abs(round_to(v, 0.01) - v) <= 0.005 + 1e-12 and round_to(round_to(v, 0.01), 0.01) == round_to(v, 0.01)
