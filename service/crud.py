@@ -33,7 +33,7 @@ def create_team(session: Session, name: str) -> tuple[Team, str]:
     """
     names.check_team_name(name)
     if session.scalar(select(Team.id).where(Team.name == name)) is not None:
-        raise IngestError("team_exists", f"team {name!r} exists", "pick another name", 409)
+        raise IngestError("team_exists", f"team {name!r} exists", "pick another name")
     key_id, secret = secrets.token_hex(8), secrets.token_urlsafe(32)
     team = Team(name=name, key_id=key_id, token_hash=hash_secret(secret))
     session.add(team)
@@ -182,11 +182,13 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
     taken = session.scalar(select(Submission.sha256).where(
         Submission.method_id == method.id, Submission.case_id == case.id, Submission.status != "failed").limit(1))
     if taken is not None and taken != sha256:
-        raise IngestError("hidden_resubmission",
+        err = IngestError("hidden_resubmission",
                           f"method {method.name!r} already has a submission for hidden case {case.case_id}",
                           "a hidden suite scores one submission per method and case: upload a new version "
                           "under a new method name (it starts over on every case and counts against the "
-                          "daily limits)", 409)
+                          "daily limits)")
+        err.status = 409  # Conflict (where the API maps codes to statuses: hidden_resubmission -> 409)
+        raise err
 
 
 def submissions_today(session: Session, method_id: int, suite_id: int, now: datetime | None = None) -> int:

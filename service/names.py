@@ -54,7 +54,7 @@ def check_method_name(name: str) -> str:
     """``name`` if valid, else IngestError 422 ``bad_method_name``."""
     problem = method_name_problem(name)
     if problem:
-        raise IngestError("bad_method_name", problem, "e.g. my-demons or ants-syn_1.2", 422)
+        raise IngestError("bad_method_name", problem, "e.g. my-demons or ants-syn_1.2")
     return name
 
 
@@ -62,7 +62,7 @@ def check_team_name(name: str) -> str:
     """``name`` if valid, else IngestError 422 ``bad_team_name``."""
     problem = team_name_problem(name)
     if problem:
-        raise IngestError("bad_team_name", problem, "e.g. Lab of Imaging, TU Delft", 422)
+        raise IngestError("bad_team_name", problem, "e.g. Lab of Imaging, TU Delft")
     return name
 
 
