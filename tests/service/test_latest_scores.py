@@ -51,9 +51,13 @@ def test_migration_backfill_equals_the_maintained_table(fresh_db, data_dir):
         process_submission(sid, factory, settings, cache=TruthCache(1))
     maintained = _latest(factory)
     assert len({(r[0], r[1]) for r in maintained}) == 2
+    with factory() as s:
+        n_scores = s.execute(text("SELECT count(*) FROM scores")).scalar()
     command.downgrade(alembic_config(url), "0001")
-    with factory() as s:  # the downgrade lost nothing (batch mode on SQLite would cascade-delete cases)
+    with factory() as s:  # the downgrade lost nothing: a batch-mode table copy on SQLite DROPs the old
+        # table, and with foreign keys on that DROP cascades to every row that references it
         assert s.execute(text("SELECT count(*) FROM submissions WHERE status = 'scored'")).scalar() == 3
+        assert s.execute(text("SELECT count(*) FROM scores")).scalar() == n_scores > 0
     migrate(url)
     assert _latest(factory) == maintained
 
