@@ -1,0 +1,109 @@
+"""The leaderboard, case and submission pages in headless Chromium, against a live server whose
+submissions were uploaded over HTTP and scored by its embedded worker."""
+from __future__ import annotations
+
+import io
+import re
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from .browser import REPO, browser, live_server
+from .conftest import truth_inverse, write_case
+
+SCALES = (0.5, 2.0, 6.0)  # translation scale of each public case: small to large motion
+
+
+@pytest.fixture(scope="module")
+def scored(tmp_path_factory):
+    data = tmp_path_factory.mktemp("pages")
+    paths = [write_case(data, f"pub-{i}", "webs", t=s * np.array([1.0, -0.5, 0.8])) for i, s in enumerate(SCALES)]
+    write_case(data, "hid-0", "webh", visibility="hidden")
+    with live_server(data) as (url, env):
+        out = subprocess.run([sys.executable, "-m", "physreg", "admin", "create-team", "weblab"], cwd=REPO, env=env,
+                             capture_output=True, text=True, timeout=120, check=True).stdout
+        token = re.search(r"prb_\S+", out).group(0)
+        ids = []
+        for i, p in enumerate(paths):
+            inv = truth_inverse(p)
+            for method, field, runtime in (("exact", inv, 1.0), ("half", 0.5 * inv, 3.0),
+                                           ("zero", np.zeros_like(inv), 0.1)):
+                buf = io.BytesIO()
+                np.save(buf, field.astype(np.float32))
+                r = httpx.post(f"{url}/api/v1/cases/pub-{i}/submissions", headers={"Authorization": f"Bearer {token}"},
+                               files={"field": ("f.npy", buf.getvalue())},
+                               data={"method": method, "runtime_s": str(runtime)}, timeout=60)
+                assert r.status_code == 202, r.text
+                ids.append(r.json()["id"])
+        t_end = time.monotonic() + 120
+        while any(httpx.get(f"{url}/api/v1/submissions/{i}").json()["status"] != "scored" for i in ids):
+            assert time.monotonic() < t_end, "submissions not scored in time"
+            time.sleep(0.5)
+        yield url, ids
+
+
+def _api_rows(url: str, region: str) -> list[dict]:
+    return httpx.get(f"{url}/api/v1/leaderboard", params={"suite": "webs", "region": region}).json()["rows"]
+
+
+def test_leaderboard_page_matches_the_api_sorts_and_picks(scored):
+    url, _ = scored
+    with browser() as new_page:
+        p = new_page(url)
+        p.page.goto(f"{url}/leaderboard/webs")
+        api = _api_rows(url, "prostate")
+        names = p.page.locator("table.board tbody tr td:nth-child(2)").all_inner_texts()
+        assert names == [r["method"] for r in api]
+        headers = p.page.locator("table.board thead th").all_inner_texts()
+        col = headers.index("prostate")
+        cells = p.page.locator(f"table.board tbody tr td:nth-child({col + 1})").all_inner_texts()
+        assert cells == [r["display"] for r in api]
+        # identity and perfect rows are there, unranked; methods are ranked exact < half < zero
+        assert [r["method"] for r in api if r["rank"]] == ["exact", "half", "zero"]
+        # one point per method with a declared runtime, and the Pareto front drawn
+        assert p.page.locator("svg.speed-chart circle.point[data-series$='(weblab)']").count() == 3
+        assert p.page.locator("svg.speed-chart polyline.series-line").count() == 1
+        # stability: one line per method, and the zero field fails (error = motion > 0.5 x motion)
+        assert p.page.locator("svg.stability-chart polyline.series-line").count() == 3
+        assert p.page.locator("svg.stability-chart text.mark").count() >= 1
+        p.screenshot("leaderboard")
+        # sorting by the prostate column, descending on the second click
+        p.page.locator("table.board thead th").nth(col).click()
+        p.page.locator("table.board thead th").nth(col).click()
+        vals = [float(v) for v in p.page.locator(f"table.board tbody tr td:nth-child({col + 1})")
+                .evaluate_all("tds => tds.map(td => td.dataset.v).filter(v => v !== '')")]
+        assert vals == sorted(vals, reverse=True) and len(vals) >= 4
+        # the region picker re-ranks without editing the URL
+        p.page.select_option("form.picker select[name=region]", "domain")
+        p.page.wait_for_url(re.compile(r"region=domain"))
+        names = p.page.locator("table.board tbody tr td:nth-child(2)").all_inner_texts()
+        assert names == [r["method"] for r in _api_rows(url, "domain")]
+        assert p.errors == []
+
+
+def test_case_pages_show_slices_for_public_and_nothing_of_the_truth_for_hidden(scored):
+    url, ids = scored
+    with browser() as new_page:
+        p = new_page(url)
+        p.page.goto(f"{url}/cases/pub-2")
+        p.page.wait_for_function("document.images.length > 0 && document.images[0].complete")
+        assert p.page.evaluate("document.images[0].naturalWidth") > 300
+        p.screenshot("case")
+        p.page.goto(f"{url}/cases/hid-0")
+        assert p.page.locator("img").count() == 0 and "magnitude" not in p.page.content()
+        p.page.goto(f"{url}/submissions/{ids[0]}")
+        assert "Scores" in p.page.content() and "prostate" in p.page.content()
+        p.screenshot("submission")
+        assert p.errors == []
+
+
+def test_unknown_region_and_context_metric_on_the_page(scored):
+    url, _ = scored
+    r = httpx.get(f"{url}/leaderboard/webs", params={"region": "nope"})
+    assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_region"
+    board = httpx.get(f"{url}/api/v1/leaderboard", params={"suite": "webs", "metric": "truth_disp"}).json()
+    assert board["ranked"] is False and all(row["rank"] is None for row in board["rows"])
