@@ -20,6 +20,7 @@ FORMAT_VERSION = 1
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")
+SECRET_ATTR = "suite_secret"
 
 
 class BundleError(ValueError):
@@ -49,6 +50,9 @@ class CaseBundle:
     mesh_constrained: np.ndarray | None = None
     mesh_loaded: np.ndarray | None = None
     material_table: dict = field(default_factory=dict)  # {id: {"name", "E_kPa", "nu"}}
+    # hidden suites only: the secret their seeds were derived from (solver.suites); root attr
+    # SECRET_ATTR, read back only to rebuild the suite; never served, exported or logged
+    suite_secret: str | None = field(default=None, repr=False)
 
     def validate(self) -> None:
         s = self.grid.shape
@@ -80,6 +84,8 @@ def write_bundle(path: str | os.PathLike, case: CaseBundle) -> Path:
             f.attrs["scene"] = json.dumps(case.scene, sort_keys=True)
             f.attrs["solver_version"] = case.solver_version
             f.attrs["stats"] = json.dumps(_jsonable(case.stats), sort_keys=True)
+            if case.suite_secret:
+                f.attrs[SECRET_ATTR] = case.suite_secret
             g = f.create_group("grid")
             g.attrs["origin"] = np.asarray(case.grid.origin, dtype=np.float64)
             g.attrs["spacing"] = np.asarray(case.grid.spacing, dtype=np.float64)
@@ -216,7 +222,23 @@ class BundleReader:
             mesh_displacement=a("mesh/displacement") if mesh else None,
             mesh_constrained=a("mesh/constrained") if mesh else None,
             mesh_loaded=a("mesh/loaded") if mesh else None, material_table=self.material_table,
+            suite_secret=_attr_str(self._f.attrs.get(SECRET_ATTR)),
         )
+
+
+def read_suite_secret(path: str | os.PathLike) -> str | None:
+    """The hidden-suite secret stored in a bundle (any format version), or None."""
+    try:
+        with h5py.File(path, "r") as f:
+            return _attr_str(f.attrs.get(SECRET_ATTR))
+    except OSError:
+        return None
+
+
+def _attr_str(v) -> str | None:
+    if v is None:
+        return None
+    return v.decode() if isinstance(v, bytes) else str(v)
 
 
 def read_bundle(path: str | os.PathLike) -> CaseBundle:

@@ -11,7 +11,8 @@
   the closest points on the target and source voxel-face surfaces (sampled 4 x 4 per
   face), so the staircase of both label maps cancels. Or matched to target surface point
   sets (surface meshes): each node goes to its closest target point.
-- ``pressure`` (experiment 2): bladder lumen pressure in kPa on the lumen faces,
+- ``pressure`` (experiment 2): bladder lumen pressure in kPa on the lumen faces (constant, or
+  with a linear gradient ``gradient_per_mm``),
   oriented so that p > 0 inflates the bladder (see scene.PressureLoad).
 - ``scale`` multiplies every load. Bones and the outer ROI boundary are fixed (u = 0);
   a prescribed node on them keeps u = 0 (the default ROI leaves >= 40 mm of tissue around
@@ -113,7 +114,11 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
       canal gets the same hoop strain delta_r / (2 max r)). Inside the tube the field is linear, outside it decays as a
       2D source and dipole (radial r/rho, translation (r/rho)^2). Along z it is full over the prostate
       and fades (smoothstep) to 0 ``rectum_taper_mm`` below its apex (anal canal) and above
-      its base (sigmoid), so the axial shear stays about 0.75 delta_r / taper.
+      its base (sigmoid), so the axial shear stays about 0.75 delta_r / taper. With
+      ``rectum_segments`` delta_r(z) is instead the sum of the segments' windows times their
+      own distension (negative: that stretch narrows, e.g. the gas that left it).
+    - ``bladder_lateral_asymmetry`` a scales the lateral growth by 1 + a on the left (+x) of the base
+      point and 1 - a on the right (asymmetric filling).
     """
     pts = np.asarray(points, float)
     V = np.zeros_like(pts)
@@ -128,13 +133,16 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         d = pts - a
         desc = float(load.bladder_base_descent_mm)
         rate = (db + desc) / H                       # dilation rate (strain) of the bladder
-        V_b = np.stack([rate * load.bladder_lateral_fraction * d[:, 0],
+        asym = float(getattr(load, "bladder_lateral_asymmetry", 0.0))
+        lat = load.bladder_lateral_fraction * (1.0 + asym * np.sign(d[:, 0]))  # continuous: 0 at d_x = 0
+        V_b = np.stack([rate * lat * d[:, 0],
                         rate * load.bladder_anterior_fraction * np.minimum(d[:, 1], 0.0),
                         rate * d[:, 2] - desc], axis=1)
         sp = np.asarray(grid.spacing, float)[::-1]
         dist = _sample_scalar(ndimage.distance_transform_edt(~bl, sampling=sp), grid, pts)
         V += V_b * np.exp(-0.5 * (dist / load.bladder_decay_mm) ** 2)[:, None]
-    dr = float(load.rectum_distension_mm)
+    segs = list(getattr(load, "rectum_segments", None) or [])
+    dr = float(load.rectum_distension_mm) if not segs else max(abs(s.distension_mm) for s in segs)
     cl = rectum_centreline(labels, grid) if dr != 0.0 else None
     if cl is not None:
         z, cx, cy, r = cl
@@ -143,7 +151,7 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         pz = pts[:, 2]
         c = np.stack([np.interp(pz, z, cx), np.interp(pz, z, cy)], axis=1)
         rr = np.maximum(np.interp(pz, z, r), 1e-6)
-        amp = dr * rr / r.max()        # the same hoop strain along the tube (the anal canal is narrower)
+        narrow = rr / r.max()          # the same hoop strain along the tube (the anal canal is narrower)
         q = pts[:, :2] - c
         rho = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
         inside = rho <= rr
@@ -151,14 +159,25 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         trans = np.where(inside, 1.0, (rr / rho) ** 2)
         if pr.any():
             zp = xyz[..., 2][pr]
-            z_mid, z_top = zp.min(), zp.max()
+            z_lo, z_hi = zp.min(), zp.max()
         else:
-            z_mid, z_top = z.min() + load.rectum_taper_mm, z.max() - load.rectum_taper_mm
+            z_lo, z_hi = z.min() + load.rectum_taper_mm, z.max() - load.rectum_taper_mm
         L_t = max(load.rectum_taper_mm, 1e-6)
-        t = _smoothstep((pz - (z_mid - L_t)) / L_t) * (1.0 - _smoothstep((pz - z_top) / L_t))
-        V[:, 0] += 0.5 * amp * t * radial[:, 0]
-        V[:, 1] += 0.5 * amp * t * (radial[:, 1] - trans)
+        if segs:
+            zc = 0.5 * (z_lo + z_hi)
+            profile = sum(s.distension_mm * _window(pz, zc + s.center_mm - 0.5 * s.length_mm,
+                                                    zc + s.center_mm + 0.5 * s.length_mm, L_t) for s in segs)
+        else:
+            profile = float(load.rectum_distension_mm) * _window(pz, z_lo, z_hi, L_t)
+        amp = profile * narrow
+        V[:, 0] += 0.5 * amp * radial[:, 0]
+        V[:, 1] += 0.5 * amp * (radial[:, 1] - trans)
     return V
+
+
+def _window(z: np.ndarray, lo: float, hi: float, taper: float) -> np.ndarray:
+    """1 on [lo, hi], fading (smoothstep) to 0 over ``taper`` mm on either side."""
+    return _smoothstep((z - (lo - taper)) / taper) * (1.0 - _smoothstep((z - hi) / taper))
 
 
 def dense_surface_points(region: np.ndarray, grid: Grid, sub: int = 4) -> np.ndarray:
@@ -282,7 +301,12 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
         if faces.shape[0] == 0:
             raise ValueError("bladder pressure load, but the mesh has no bladder lumen faces")
         p = load.bladder_pressure_kPa * load.scale
-        force = pressure_load(mesh.nodes, faces, p)
+        g = np.asarray(getattr(load, "gradient_per_mm", (0.0, 0.0, 0.0)), float)
+        if g.any():  # non-uniform: p (1 + g . (c - c_lumen)) per face
+            c = mesh.nodes[faces].mean(axis=1)
+            force = pressure_load(mesh.nodes, faces, p * (1.0 + (c - c.mean(axis=0)) @ g))
+        else:
+            force = pressure_load(mesh.nodes, faces, p)
         loaded = np.unique(faces).astype(np.int32)
         nodes, vals = zero_nodes, np.zeros((zero_nodes.size, 3))
         info.update(pressure_kPa=float(p), n_faces=int(faces.shape[0]),

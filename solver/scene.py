@@ -194,6 +194,17 @@ def default_materials() -> dict[int, Material]:
 
 
 # -------------------------------------------------------------------------- loads
+class RectalSegment(_Model):
+    """A stretch of the rectum whose diameter changes (gas or stool arriving, > 0, or leaving, < 0).
+
+    Full change over ``length_mm`` centred ``center_mm`` above the prostate's mid-height (z),
+    fading to 0 over ``SurfaceLoad.rectum_taper_mm`` on either side.
+    """
+    center_mm: float = 0.0
+    length_mm: float = Field(35.0, ge=0.0)
+    distension_mm: float = 3.5
+
+
 class SurfaceLoad(_Model):
     """Experiment 1: Dirichlet displacement on the bladder and rectum surfaces.
 
@@ -211,13 +222,23 @@ class SurfaceLoad(_Model):
     bladder_base_descent_mm: float = 2.5               # the filling bladder's base descends onto the prostate
     bladder_neck_free_mm: float = Field(0.0, ge=0.0)  # bladder nodes this close to the prostate stay free
     rectum_taper_mm: float = Field(35.0, gt=0.0)      # distension fades over this length along z
+    # > 0: the bladder grows more to the patient's left (+x) than to the right, by factors 1 +- a
+    bladder_lateral_asymmetry: float = Field(0.0, ge=-0.9, le=0.9)
+    # empty: one distension of rectum_distension_mm over the prostate's height; else these
+    # segments (their own amplitudes, rectum_distension_mm unused) along the rectum
+    rectum_segments: list[RectalSegment] = Field(default_factory=list)
     scale: float = Field(1.0, ge=0.0)
 
 
 class PressureLoad(_Model):
-    """Experiment 2: a constant bladder lumen pressure (kPa); > 0 inflates, < 0 is inward."""
+    """Experiment 2: a bladder lumen pressure (kPa); > 0 inflates, < 0 is inward.
+
+    ``gradient_per_mm`` g (1/mm, LPS) makes it non-uniform: a lumen face at centroid c takes
+    p (1 + g . (c - c_lumen)), c_lumen the mean of the lumen face centroids (0: constant, as in the paper).
+    """
     kind: Literal["pressure"] = "pressure"
     bladder_pressure_kPa: float = -0.45
+    gradient_per_mm: Vec3 = (0.0, 0.0, 0.0)
     scale: float = Field(1.0, ge=0.0)
 
 

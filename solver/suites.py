@@ -1,42 +1,65 @@
 """Named suites of cases (``physreg build-suite NAME``).
 
-Both suites have one structure: 3 anatomies (seeds 0, 1 train/public, seed 2 test/hidden);
-the hidden test split is written as its own suite ``<name>-test`` (the service hides a
-whole suite as soon as one of its cases is hidden, so the public training split stays
-downloadable only if the two live apart). ``physreg build-suite NAME`` builds both.
-per seed experiment 1 (surface-driven, x1), experiment 2 (bladder pressure) and the
-stability ladder of experiment 1 at x0.5, x2, x4 (x1 is ``exp1`` itself), so 5 cases a
-seed and 15 a suite. Case ids are ``<suite>-s<seed>-<exp>``, unique across suites.
+A suite ``NAME`` is a public training split; its hidden test split is its own suite
+``NAME-test`` (the service hides a whole suite as soon as one of its cases is hidden, so the
+public split stays downloadable only if the two live apart). ``physreg build-suite NAME``
+builds both. Each split holds ``n_train`` / ``n_test`` anatomies (patients), and per anatomy
+experiment 1 (surface-driven), experiment 2 (bladder pressure) and the stability ladder:
+surface loads at the magnitudes ``LADDER`` times the nominal one. Every case draws its own
+load pattern (``solver.load_draws``) and its own acquisition noise, so no case is a rescaled
+copy of another. Case ids are ``<suite>-c<NN>-<tag>`` (NN: the anatomy's index in its split);
+they carry no seed.
+
+Seeds. Every seed (anatomy, load draw, noise) is ``case_seed(key, split, anatomy, tag,
+purpose)``, a keyed BLAKE2b hash. The public split uses the empty key, so it is reproducible
+from this code. The hidden split's key is derived from a secret that only the server holds:
+``PHYSREG_SUITE_SECRET`` if set, else the secret stored in the existing hidden bundles
+(root attribute ``suite_secret``, so ``--force`` rebuilds the same cases), else a fresh
+``secrets.token_hex(32)`` drawn at build time. The secret never enters a scene, a case id,
+``stats``, a log line or this function's return value; without it the public code cannot
+reproduce the hidden cases.
 
 - ``pelvis-v1``: 2 mm voxels, 96 x 72 x 88 (192 x 144 x 176 mm ROI holding all organs, 40 mm above the dome);
   mesh levels 8, 4 and 2 mm at the organ interfaces (16 mm far away), then 1 mm within 4 mm of
   the prostate; the uniform levels give observed rates for bladder, rectum and domain, the local
   one a Richardson estimate for the prostate (pipeline.level_estimates).
 - ``pelvis-quick``: 4 mm voxels, 48 x 36 x 44 over the same ROI; mesh levels 8 mm and
-  4 mm (16 mm far away). The demo suite, built in minutes.
+  4 mm (16 mm far away). The demo suite, built in minutes. Its public anatomies and loads are
+  those of ``pelvis-v1`` (the public seeds do not depend on the suite's name).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
+import secrets
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from .scene import GridSpec, MeshSettings, PressureLoad, Scene, SurfaceLoad, SyntheticAnatomy
+import numpy as np
+
+from .scene import GridSpec, MeshSettings, Scene, SyntheticAnatomy
 
 log = logging.getLogger(__name__)
 
 LADDER = (0.5, 2.0, 4.0)
+SECRET_ENV = "PHYSREG_SUITE_SECRET"
+
+
+class SuiteSecretError(ValueError):
+    """The hidden split's secret is ambiguous (environment and existing bundles disagree, ...)."""
 
 
 @dataclass(frozen=True)
 class SuiteSpec:
     grid: GridSpec
     mesh: MeshSettings
-    train_seeds: tuple[int, ...] = (0, 1)
-    test_seeds: tuple[int, ...] = (2,)
+    n_train: int = 3
+    n_test: int = 3
+    ladder: tuple[float, ...] = LADDER
 
 
 SUITES: dict[str, SuiteSpec] = {
@@ -47,36 +70,124 @@ SUITES: dict[str, SuiteSpec] = {
 }
 
 
-def suite_scenes(name: str) -> list[Scene]:
+def secret_key(secret: str | None) -> bytes:
+    """The BLAKE2b key of a split: empty for the public split, a hash of the secret for the hidden one."""
+    return b"" if secret is None else hashlib.blake2b(secret.encode(), digest_size=32,
+                                                      person=b"physreg-secret").digest()
+
+
+def case_seed(key: bytes, *parts) -> int:
+    """A 63-bit seed from a keyed BLAKE2b hash of ``parts`` (JSON); ``key`` from :func:`secret_key`."""
+    h = hashlib.blake2b(json.dumps(list(parts)).encode(), digest_size=8, key=key, person=b"physreg-seed")
+    return int.from_bytes(h.digest(), "big") >> 1
+
+
+def _case_loads(rng_for, spec: SuiteSpec) -> list[tuple[str, object, dict]]:
+    """(tag, load, tags) of one anatomy's cases; ``rng_for(tag)`` is the case's load generator."""
+    from .load_draws import draw_pressure_load, draw_surface_load
+
+    cases = []
+    for tag, draw, mag, tags in ([("exp1", draw_surface_load, 1.0, {"experiment": "exp1", "ladder_scale": 1.0}),
+                                  ("exp2", draw_pressure_load, 1.0, {"experiment": "exp2"})]
+                                 + [(f"ladder-x{s:g}", draw_surface_load, s, {"experiment": "exp1", "ladder_scale": s})
+                                    for s in spec.ladder]):
+        load, drawn = draw(rng_for(tag), magnitude=mag)
+        cases.append((tag, load, {**tags, **drawn}))
+    return cases
+
+
+def split_scenes(name: str, split: str, secret: str | None = None) -> list[Scene]:
+    """The scenes of one split of suite ``name``; ``secret`` keys the hidden ``test`` split's seeds."""
+    spec = SUITES[name]
+    hidden = split == "test"
+    key = secret_key(secret if hidden else None)
+    suite = f"{name}-test" if hidden else name
+    out = []
+    for k in range(spec.n_test if hidden else spec.n_train):
+        common = dict(suite=suite, split=split, visibility="hidden" if hidden else "public",
+                      anatomy=SyntheticAnatomy(seed=case_seed(key, split, k, "anatomy")),
+                      grid=spec.grid, mesh=spec.mesh)
+
+        def rng_for(tag, k=k):
+            return np.random.default_rng(case_seed(key, split, k, tag, "load"))
+
+        for tag, load, tags in _case_loads(rng_for, spec):
+            out.append(Scene(name=f"{suite} case {k:02d} {tag}", case_id=f"{suite}-c{k:02d}-{tag}", load=load,
+                             tags={**tags, "anatomy": k}, seed=case_seed(key, split, k, tag, "noise"), **common))
+    return out
+
+
+def suite_scenes(name: str, secret: str | None = None) -> list[Scene]:
+    """Every scene of suite ``name``: its public split, then its hidden ``-test`` split.
+
+    Without ``secret`` the hidden scenes are keyed by a fresh random secret: their ids and
+    structure are right, their content is not reproducible (as for anyone without the secret).
+    """
     if name not in SUITES:
         raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(SUITES))}")
-    spec = SUITES[name]
-    out = []
-    for seed in spec.train_seeds + spec.test_seeds:
-        split = "train" if seed in spec.train_seeds else "test"
-        common = dict(suite=name if split == "train" else f"{name}-test", split=split,
-                      visibility="public" if split == "train" else "hidden",
-                      anatomy=SyntheticAnatomy(seed=seed), grid=spec.grid, mesh=spec.mesh)
-        cases = [("exp1", SurfaceLoad(), {"experiment": "exp1", "ladder_scale": 1.0}),
-                 ("exp2", PressureLoad(), {"experiment": "exp2"})]
-        cases += [(f"ladder-x{s:g}", SurfaceLoad(scale=s), {"experiment": "exp1", "ladder_scale": s})
-                  for s in LADDER]
-        for k, (tag, load, tags) in enumerate(cases):
-            out.append(Scene(name=f"{name} seed {seed} {tag}", case_id=f"{name}-s{seed}-{tag}", load=load,
-                             tags=tags, seed=100 * seed + k, **common))
-    return out
+    return split_scenes(name, "train") + split_scenes(name, "test", secret or secrets.token_hex(32))
+
+
+def resolve_secret(hidden_dir: Path, force: bool) -> tuple[str, str]:
+    """(secret, where it came from) for the hidden split whose bundles live in ``hidden_dir``.
+
+    ``PHYSREG_SUITE_SECRET`` wins; else the one secret stored in the existing bundles; else a
+    fresh ``secrets.token_hex(32)``. Without ``force`` (existing bundles are kept), bundles
+    without a secret or with another one than the environment's would mix two keyings: refused.
+    """
+    from .bundle import read_suite_secret
+
+    env = os.environ.get(SECRET_ENV) or None
+    existing = sorted(hidden_dir.glob("*.h5")) if hidden_dir.is_dir() else []
+    stored = [read_suite_secret(p) for p in existing]
+    found = {s for s in stored if s}
+    if not force and None in stored:
+        raise SuiteSecretError(f"{hidden_dir.name}: {stored.count(None)} existing bundle(s) carry no secret "
+                               "(they are reproducible from the public code); rebuild with --force")
+    if env is not None:
+        if not force and found - {env}:
+            raise SuiteSecretError(f"{hidden_dir.name}: {SECRET_ENV} differs from the secret of the existing "
+                                   "bundles; unset it, or rebuild them all with --force")
+        return env, "environment"
+    if len(found) > 1:
+        raise SuiteSecretError(f"{hidden_dir.name}: the existing bundles carry {len(found)} different secrets; "
+                               f"set {SECRET_ENV} and rebuild with --force")
+    if found:
+        return found.pop(), "existing bundles"
+    return secrets.token_hex(32), "drawn"
 
 
 def default_out_dir() -> Path:
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 
 
+def _build_one(sc: Scene, out_dir: Path, secret: str | None) -> Path:
+    from .bundle import write_bundle
+    from .pipeline import bundle_path, simulate
+
+    case, _, _ = simulate(sc, progress=False)
+    if sc.visibility == "hidden":
+        case.suite_secret = secret
+    path = write_bundle(bundle_path(out_dir, sc), case)
+    log.info("wrote %s (%.1f s, %d dof)", path, case.stats["timings"]["total"], case.stats["dof"])
+    return path
+
+
 def build_suite(name: str, out_dir: str | Path | None = None, force: bool = False, progress: bool = True) -> dict:
+    """Build suite ``name`` and its hidden ``-test`` split into ``out_dir/<suite>/<case_id>.h5``.
+
+    Existing bundles are skipped unless ``force``. The returned summary names where the hidden
+    split's secret came from (``secret_source``), never the secret.
+    """
     from tqdm import tqdm
 
-    from .pipeline import build_case, bundle_path
+    from .pipeline import bundle_path
+    if name not in SUITES:
+        raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(SUITES))}")
     out_dir = Path(out_dir) if out_dir else default_out_dir()
-    scenes = suite_scenes(name)
+    secret, source = resolve_secret(out_dir / f"{name}-test", force)
+    log.info("hidden split %s-test: secret %s", name, source)
+    scenes = split_scenes(name, "train") + split_scenes(name, "test", secret)
     built, skipped, failed = [], [], []
     t0 = time.perf_counter()
     for sc in tqdm(scenes, desc=name, unit="case", disable=not progress):
@@ -86,30 +197,30 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
             continue
         t = time.perf_counter()
         try:
-            build_case(sc, out_dir, progress=False)
+            _build_one(sc, out_dir, secret)
         except Exception as exc:  # keep building the rest; report it
             log.exception("case %s failed", sc.case_id)
             failed.append({"case_id": sc.case_id, "error": f"{type(exc).__name__}: {exc}"})
             continue
         built.append({"case_id": sc.case_id, "path": str(path), "time_s": time.perf_counter() - t})
     return {"suite": name, "out": str(out_dir), "suites": sorted({sc.suite for sc in scenes}),
-            "n_cases": len(scenes), "built": built,
+            "n_cases": len(scenes), "built": built, "secret_source": source,
             "skipped": skipped, "failed": failed, "time_s": time.perf_counter() - t0}
 
 
 def build_suite_command(args) -> int:
     """``physreg build-suite NAME [--out DIR] [--force] [--json]``."""
-    import json
     try:
         res = build_suite(args.name, args.out, force=args.force, progress=True)
-    except KeyError as exc:
+    except (KeyError, SuiteSecretError) as exc:
         sys.stderr.write(f"error: {exc.args[0]}\n")
         return 2
     if args.json:
         sys.stdout.write(json.dumps(res, sort_keys=True) + "\n")
     else:
         print(f"{res['suite']}: {len(res['built'])} built, {len(res['skipped'])} skipped (exist; --force rebuilds), "
-              f"{len(res['failed'])} failed, {res['time_s']:.1f} s -> {res['out']} ({', '.join(res['suites'])})")
+              f"{len(res['failed'])} failed, {res['time_s']:.1f} s -> {res['out']} ({', '.join(res['suites'])}; "
+              f"hidden split's secret: {res['secret_source']})")
         for f in res["failed"]:
             print(f"failed: {f['case_id']}: {f['error']}")
     return 1 if res["failed"] else 0

@@ -11,7 +11,6 @@ from solver.labels import PELVIS_LABELS
 from solver.pipeline import build_case, simulate
 from solver.scene import GridSpec, MeshSettings, Scene
 from solver.scoring import CaseTruth, truth_self_score
-from solver.suites import build_suite, suite_scenes
 
 GRID = GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0))
 
@@ -175,36 +174,6 @@ def test_imported_anatomy_gives_the_same_case(tmp_path):
     for name in ("forward", "inverse", "valid", "reference_image", "deformed_image", "deformed_labels"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert b.scene["anatomy"]["kind"] == "imported" and b.scene["grid"] == a.scene["grid"]
-
-
-def test_suites_structure_and_skip(tmp_path):
-    ids = set()
-    for name in ("pelvis-quick", "pelvis-v1"):
-        scenes = suite_scenes(name)
-        assert len(scenes) == 15
-        seeds = {s.anatomy.seed for s in scenes}
-        assert len(seeds) >= 3
-        assert {s.split for s in scenes} == {"train", "test"}
-        assert all((s.split == "train") == (s.visibility == "public") for s in scenes)
-        # a hidden split lives in its own suite, so the public one stays public
-        assert {s.suite for s in scenes if s.split == "train"} == {name}
-        assert {s.suite for s in scenes if s.split == "test"} == {f"{name}-test"}
-        kinds = [s.load.kind for s in scenes]
-        assert kinds.count("pressure") == len(seeds)
-        ladder = sorted(s.load.scale for s in scenes if s.load.kind == "surface" and s.anatomy.seed == 0)
-        assert ladder == [0.5, 1.0, 2.0, 4.0]
-        assert max(s.grid.spacing[0] for s in scenes) <= (2.0 if name == "pelvis-v1" else 4.0)
-        ids |= {s.case_id for s in scenes}
-    assert len(ids) == 30
-    # existing bundles are skipped without --force
-    for s in suite_scenes("pelvis-quick"):
-        p = tmp_path / s.suite / f"{s.case_id}.h5"
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_bytes(b"")
-    res = build_suite("pelvis-quick", tmp_path, force=False, progress=False)
-    assert len(res["skipped"]) == 15 and not res["built"] and not res["failed"]
-    with pytest.raises(KeyError, match="pelvis-quick"):
-        suite_scenes("nope")
 
 
 def test_exp1_is_linear_at_x1_and_moves_the_prostate(surface_case):

@@ -1,0 +1,73 @@
+"""Per-case load patterns drawn from a seed (suite cases are independent, not rescaled copies).
+
+A surface load (experiment 1 and the ladder) draws, from its own generator:
+- the bladder: filling (dome up, base down onto the prostate) or voiding (the reverse), the
+  dome change and base motion independently, the lateral and anterior growth rates, and a
+  left/right asymmetry of the filling;
+- the rectum: either *gas* moving (one stretch distends while another, 25 mm or more away,
+  narrows as the gas leaves it) or *stool* arriving (one longer stretch distends), with where
+  along the rectum (relative to the prostate's mid-height) and how long each stretch is.
+The load is shared between the organs (the bladder takes a drawn ``share`` in [0.2, 0.8] of
+twice its nominal amplitude, the rectum the rest), so which organ drives the case varies.
+``magnitude`` multiplies the whole pattern (the load's ``scale``); amplitudes are drawn within
++-25 % of the shared nominal ones (``NOMINAL``), so ladder rungs keep their order of magnitude
+while their patterns differ. The pressure load draws the inward bladder pressure within +-40 % of nominal.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .scene import PressureLoad, RectalSegment, SurfaceLoad
+
+# nominal amplitudes (mm, kPa): the scene defaults at which experiment 1 stays linear (scene.py)
+NOMINAL = {"dome_mm": 2.5, "base_mm": 2.5, "rectum_mm": 3.5, "pressure_kPa": -0.45}
+P_FILLING = 0.5          # the bladder fills or voids between the two scans
+GAS_MIN_SEPARATION_MM = 25.0
+PRESSURE_GRADIENT_MAX = 0.025  # 1/mm
+
+
+def _amp(rng: np.random.Generator, nominal: float) -> float:
+    return float(nominal * rng.uniform(0.75, 1.25))
+
+
+def _rectal_segments(rng: np.random.Generator, weight: float) -> tuple[str, list[RectalSegment]]:
+    d = weight * _amp(rng, NOMINAL["rectum_mm"])
+    if rng.uniform() < 0.5:
+        c_in = rng.uniform(-30.0, 40.0)
+        side = rng.choice([-1.0, 1.0])
+        c_out = c_in + side * rng.uniform(GAS_MIN_SEPARATION_MM, 45.0)
+        return "gas", [RectalSegment(center_mm=float(c_in), length_mm=float(rng.uniform(15.0, 30.0)), distension_mm=d),
+                       RectalSegment(center_mm=float(c_out), length_mm=float(rng.uniform(15.0, 30.0)),
+                                     distension_mm=-float(d * rng.uniform(0.3, 0.8)))]
+    return "stool", [RectalSegment(center_mm=float(rng.uniform(-20.0, 30.0)), length_mm=float(rng.uniform(30.0, 60.0)),
+                                   distension_mm=d)]
+
+
+def draw_surface_load(rng: np.random.Generator, magnitude: float = 1.0) -> tuple[SurfaceLoad, dict]:
+    """(a surface load with a drawn pattern at ``magnitude`` x nominal, tags describing it)."""
+    filling = bool(rng.uniform() < P_FILLING)
+    share = float(rng.uniform(0.2, 0.8))  # of the load on the bladder; the rectum takes the rest
+    sign = (1.0 if filling else -1.0) * 2.0 * share
+    content, segs = _rectal_segments(rng, 2.0 * (1.0 - share))
+    load = SurfaceLoad(
+        bladder_change_mm=sign * _amp(rng, NOMINAL["dome_mm"]),
+        bladder_base_descent_mm=sign * float(NOMINAL["base_mm"] * rng.uniform(0.3, 1.25)),
+        bladder_lateral_fraction=float(rng.uniform(0.15, 0.6)),
+        bladder_anterior_fraction=float(rng.uniform(0.15, 0.6)),
+        bladder_lateral_asymmetry=float(rng.uniform(-0.6, 0.6)),
+        rectum_segments=segs, scale=float(magnitude))
+    return load, {"bladder": "filling" if filling else "voiding", "rectal_content": content,
+                  "bladder_share": round(share, 3)}
+
+
+def draw_pressure_load(rng: np.random.Generator, magnitude: float = 1.0) -> tuple[PressureLoad, dict]:
+    """(an inward bladder pressure within +-40 % of nominal, with a gradient along a random direction; tags).
+
+    The gradient changes the pressure by up to +-``PRESSURE_GRADIENT_MAX`` per mm (relative), i.e.
+    by +-50 to 75 % across a bladder of 60 mm: the wall is pulled in more on one side.
+    """
+    p = float(NOMINAL["pressure_kPa"] * rng.uniform(0.6, 1.4))
+    d = rng.standard_normal(3)
+    g = d / np.linalg.norm(d) * rng.uniform(0.6, 1.0) * PRESSURE_GRADIENT_MAX
+    return PressureLoad(bladder_pressure_kPa=p, gradient_per_mm=tuple(float(v) for v in g),
+                        scale=float(magnitude)), {}
