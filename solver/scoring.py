@@ -4,6 +4,11 @@
 ε(x) = |v̂(x) + w(x + v̂(x))| for ``convention="forward"``, at reference-grid voxels x,
 with the submitted field interpolated trilinearly. The service and the solver's
 ``truth_self_score`` both call :func:`score_field`, so they agree by construction.
+
+Regions (``REGIONS``; every one inside the validity mask): ``domain``, each organ of the label
+table, ``periprostatic`` (outside the prostate, within ``PERIPROSTATIC_MM`` of it) and ``moving``
+(true |u| > ``MOVING_MM``). On the submitted map's own grid (fold fraction, sdlogj) they are taken
+from the deformed labels and |w| for the inverse convention.
 """
 from __future__ import annotations
 
@@ -19,6 +24,8 @@ from .grid import Grid
 log = logging.getLogger(__name__)
 
 REL_FLOOR_MM = 0.5  # ε_rel is taken over voxels with |u| above this floor
+PERIPROSTATIC_MM = 10.0  # the periprostatic region's reach from the prostate
+MOVING_MM = 1.0          # the moving region's floor on the true |u|
 CONVENTIONS = ("inverse", "forward")
 STAT_KEYS = ("mean", "std", "median", "p95", "max")
 
@@ -39,6 +46,23 @@ METRICS: dict[str, Metric] = {m.name: m for m in (
     Metric("sdlogj", "1", "lower", "standard deviation of log det J of the submitted map (J clipped at 1e-9 after counting folds)"),
     Metric("dice", "1", "higher", "Dice of warped reference labels against deformed labels (overlap, not correspondence)"),
     Metric("truth_disp", "mm", "higher", "|u|, magnitude of the true displacement (context, not a score)"),
+)}
+
+
+@dataclass(frozen=True)
+class Region:
+    name: str
+    description: str
+
+
+# Regions every case may have besides its organs (one region per name of its label table,
+# restricted to the validity mask); the service and leaderboard take them from the scores.
+REGIONS: dict[str, Region] = {r.name: r for r in (
+    Region("domain", "all mechanically simulated voxels (the validity mask)"),
+    Region("periprostatic", f"valid voxels outside the prostate whose centre lies within {PERIPROSTATIC_MM:g} mm "
+                            "of a prostate voxel centre (the tissue around the prostate, where local features "
+                            "are hard to track)"),
+    Region("moving", f"valid voxels whose true displacement |u| exceeds {MOVING_MM:g} mm"),
 )}
 
 
@@ -67,14 +91,60 @@ class CaseTruth:
             self.__dict__["_deformed_valid"] = cached
         return cached
 
+    def regions(self, side: str) -> dict[str, np.ndarray]:
+        """Region masks on the ``"reference"`` grid (labels, valid, |u|) or the ``"deformed"`` one
+        (deformed labels, deformed valid, |w|; |w(x + u(x))| = |u(x)|), cached."""
+        key = f"_regions_{side}"
+        cached = self.__dict__.get(key)
+        if cached is None:
+            if side == "reference":
+                args = (self.reference_labels, self.valid, self.forward)
+            elif side == "deformed":
+                args = (self.deformed_labels, self.deformed_valid(), self.inverse)
+            else:
+                raise ValueError(f"side must be 'reference' or 'deformed', got {side!r}")
+            cached = region_masks(args[0], self.labels_table, args[1], grid=self.grid, displacement=args[2])
+            self.__dict__[key] = cached
+        return cached
 
-def region_masks(labels: np.ndarray, labels_table: dict[int, str], valid: np.ndarray) -> dict[str, np.ndarray]:
-    """``domain`` (all mechanically simulated voxels) plus every labelled region inside it."""
+
+def periprostatic_mask(labels: np.ndarray, prostate_id: int, grid: Grid,
+                       reach_mm: float = PERIPROSTATIC_MM) -> np.ndarray:
+    """Voxels outside the prostate whose centre is within ``reach_mm`` of a prostate voxel centre.
+
+    Euclidean distance in mm on the grid's spacing (the direction is orthonormal, so it keeps
+    distances). (Z,Y,X) bool; all False without a prostate.
+    """
+    from scipy import ndimage
+
+    outside = labels != prostate_id
+    if outside.all():
+        return np.zeros(labels.shape, bool)
+    d = ndimage.distance_transform_edt(outside, sampling=np.asarray(grid.spacing, float)[::-1])
+    return outside & (d <= reach_mm)
+
+
+def region_masks(labels: np.ndarray, labels_table: dict[int, str], valid: np.ndarray, grid: Grid | None = None,
+                 displacement: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """``domain`` (all mechanically simulated voxels), every labelled region inside it, and (given
+    the grid) ``periprostatic`` and (given the true displacement (Z,Y,X,3), mm) ``moving``.
+
+    See ``REGIONS``; a region with no voxel is left out.
+    """
     out = {"domain": valid}
     for lid, name in sorted(labels_table.items()):
         m = (labels == lid) & valid
         if m.any():
             out[name] = m
+    prostate = [lid for lid, name in labels_table.items() if name == "prostate"]
+    if grid is not None and prostate:
+        m = periprostatic_mask(labels, prostate[0], grid) & valid
+        if m.any():
+            out["periprostatic"] = m
+    if displacement is not None:
+        m = (norm(np.asarray(displacement, np.float64)) > MOVING_MM) & valid
+        if m.any():
+            out["moving"] = m
     return out
 
 
@@ -106,17 +176,16 @@ def score_field(truth: CaseTruth, field: np.ndarray, convention: str = "inverse"
     del resid
     umag = norm(u)
 
-    ref_masks = region_masks(truth.reference_labels, truth.labels_table, truth.valid)
+    ref_masks = truth.regions("reference")
 
     # The submitted map's own grid: deformed for inverse, reference for forward.
     jac = jacobian_determinant(field, grid)
     if convention == "inverse":
-        own_labels, own_valid = truth.deformed_labels, truth.deformed_valid()
+        own_labels, own_masks = truth.deformed_labels, truth.regions("deformed")
         warped = sample_labels_displaced(truth.reference_labels, grid, field)
     else:
-        own_labels, own_valid = truth.reference_labels, truth.valid
+        own_labels, own_masks = truth.reference_labels, ref_masks
         warped = sample_labels_displaced(truth.deformed_labels, grid, field)
-    own_masks = region_masks(own_labels, truth.labels_table, own_valid)
     name_to_id = {v: k for k, v in truth.labels_table.items()}
 
     out: dict[str, dict[str, dict[str, float]]] = {}
@@ -161,5 +230,6 @@ def truth_self_score(truth: CaseTruth) -> dict:
     return summarize_self_score(score_field(truth, truth.inverse, "inverse"))
 
 
-__all__ = ["METRICS", "REL_FLOOR_MM", "CaseTruth", "region_masks", "score_field", "truth_self_score",
+__all__ = ["METRICS", "MOVING_MM", "PERIPROSTATIC_MM", "REGIONS", "REL_FLOOR_MM", "CaseTruth", "Region",
+           "periprostatic_mask", "region_masks", "score_field", "truth_self_score",
            "summarize_self_score", "sample_field"]
