@@ -2,8 +2,9 @@
 
 A surface load (experiment 1 and the ladder) draws, from its own generator:
 - the bladder: filling (dome up, base down onto the prostate) or voiding (the reverse), the
-  dome change and base motion independently, the lateral and anterior growth rates, and a
-  left/right asymmetry of the filling;
+  dome change and base motion independently, the lateral and anterior growth rates, a
+  left/right asymmetry of the filling, a tilt of its growth axis (up to 30 deg AP, 20 deg LR)
+  and a translation of the whole bladder (up to 3, 2, 1 mm LR, AP, SI);
 - the rectum: either *gas* moving (one stretch distends while another, 25 mm or more away,
   narrows as the gas leaves it) or *stool* arriving (one longer stretch distends), with where
   along the rectum (relative to the prostate's mid-height) and how long each stretch is.
@@ -24,6 +25,7 @@ NOMINAL = {"dome_mm": 2.5, "base_mm": 2.5, "rectum_mm": 3.5, "pressure_kPa": -0.
 P_FILLING = 0.5          # the bladder fills or voids between the two scans
 GAS_MIN_SEPARATION_MM = 25.0
 PRESSURE_GRADIENT_MAX = 0.025  # 1/mm
+SHIFT_MM = np.array([3.0, 2.0, 1.0])  # largest bladder translation per axis (LR, AP, SI) at share 0.5
 
 
 def _amp(rng: np.random.Generator, nominal: float) -> float:
@@ -55,6 +57,8 @@ def draw_surface_load(rng: np.random.Generator, magnitude: float = 1.0) -> tuple
         bladder_lateral_fraction=float(rng.uniform(0.15, 0.6)),
         bladder_anterior_fraction=float(rng.uniform(0.15, 0.6)),
         bladder_lateral_asymmetry=float(rng.uniform(-0.6, 0.6)),
+        bladder_tilt_deg=(float(rng.uniform(-30.0, 30.0)), float(rng.uniform(-20.0, 20.0))),
+        bladder_shift_mm=tuple(float(v) for v in 2.0 * share * rng.uniform(-1.0, 1.0, 3) * SHIFT_MM),
         rectum_segments=segs, scale=float(magnitude))
     return load, {"bladder": "filling" if filling else "voiding", "rectal_content": content,
                   "bladder_share": round(share, 3)}

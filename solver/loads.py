@@ -117,6 +117,8 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
       its base (sigmoid), so the axial shear stays about 0.75 delta_r / taper. With
       ``rectum_segments`` delta_r(z) is instead the sum of the segments' windows times their
       own distension (negative: that stretch narrows, e.g. the gas that left it).
+    - ``bladder_tilt_deg`` turns the growth axis (and the frame of the fractions) away from +z;
+      ``bladder_shift_mm`` adds a translation of the whole bladder (day-to-day position change).
     - ``bladder_lateral_asymmetry`` a scales the lateral growth by 1 + a on the left (+x) of the base
       point and 1 - a on the right (asymmetric filling).
     """
@@ -130,14 +132,16 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         pb = xyz[bl]
         a = np.array([pb[:, 0].mean(), pb[:, 1].mean(), pb[:, 2].min()])
         H = max(float(pb[:, 2].max() - a[2]), 1e-6)
-        d = pts - a
+        R = _tilt(getattr(load, "bladder_tilt_deg", (0.0, 0.0)))
+        d = (pts - a) @ R                            # coordinates in the frame of the growth axis R e_z
         desc = float(load.bladder_base_descent_mm)
         rate = (db + desc) / H                       # dilation rate (strain) of the bladder
         asym = float(getattr(load, "bladder_lateral_asymmetry", 0.0))
         lat = load.bladder_lateral_fraction * (1.0 + asym * np.sign(d[:, 0]))  # continuous: 0 at d_x = 0
         V_b = np.stack([rate * lat * d[:, 0],
                         rate * load.bladder_anterior_fraction * np.minimum(d[:, 1], 0.0),
-                        rate * d[:, 2] - desc], axis=1)
+                        rate * d[:, 2] - desc], axis=1) @ R.T
+        V_b += np.asarray(getattr(load, "bladder_shift_mm", (0.0, 0.0, 0.0)), float)
         sp = np.asarray(grid.spacing, float)[::-1]
         dist = _sample_scalar(ndimage.distance_transform_edt(~bl, sampling=sp), grid, pts)
         V += V_b * np.exp(-0.5 * (dist / load.bladder_decay_mm) ** 2)[:, None]
@@ -173,6 +177,14 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         V[:, 0] += 0.5 * amp * radial[:, 0]
         V[:, 1] += 0.5 * amp * (radial[:, 1] - trans)
     return V
+
+
+def _tilt(deg) -> np.ndarray:
+    """Rotation about x by deg[0], then about y by deg[1] (degrees); identity for (0, 0)."""
+    ax, ay = np.deg2rad(np.asarray(deg, float))
+    rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])
+    ry = np.array([[np.cos(ay), 0, np.sin(ay)], [0, 1, 0], [-np.sin(ay), 0, np.cos(ay)]])
+    return ry @ rx
 
 
 def _window(z: np.ndarray, lo: float, hi: float, taper: float) -> np.ndarray:

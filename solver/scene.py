@@ -224,6 +224,9 @@ class SurfaceLoad(_Model):
     rectum_taper_mm: float = Field(35.0, gt=0.0)      # distension fades over this length along z
     # > 0: the bladder grows more to the patient's left (+x) than to the right, by factors 1 +- a
     bladder_lateral_asymmetry: float = Field(0.0, ge=-0.9, le=0.9)
+    # the growth axis tilted from +z about x (toward posterior for > 0) then about y, degrees
+    bladder_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    bladder_shift_mm: Vec3 = (0.0, 0.0, 0.0)   # translation of the whole bladder (decays outside as the rest)
     # empty: one distension of rectum_distension_mm over the prostate's height; else these
     # segments (their own amplitudes, rectum_distension_mm unused) along the rectum
     rectum_segments: list[RectalSegment] = Field(default_factory=list)

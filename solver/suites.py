@@ -157,6 +157,20 @@ def resolve_secret(hidden_dir: Path, force: bool) -> tuple[str, str]:
     return secrets.token_hex(32), "drawn"
 
 
+def field_correlation(a: np.ndarray, a_valid: np.ndarray, b: np.ndarray, b_valid: np.ndarray) -> float:
+    """Pearson correlation of two displacement fields (Z,Y,X,3) over the voxels valid in both.
+
+    The three components of every common voxel form one sample vector per field; a rescaled
+    copy gives 1, an unrelated field about 0. NaN if fewer than two common voxels.
+    """
+    m = np.asarray(a_valid, bool) & np.asarray(b_valid, bool)
+    if m.sum() < 2:
+        return float("nan")
+    x = np.asarray(a, np.float64)[m].ravel()
+    y = np.asarray(b, np.float64)[m].ravel()
+    return float(np.corrcoef(x, y)[0, 1])
+
+
 def default_out_dir() -> Path:
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 

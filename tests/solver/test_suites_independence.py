@@ -1,0 +1,63 @@
+"""Cases of a suite are independent: no two truth fields correlate above 0.9.
+
+The public split's draws do not depend on the suite's grid (solver.suites), so a suite of three
+anatomies on a small 4 mm ROI with one mesh level simulates the very loads and anatomies of the
+public pelvis-quick / pelvis-v1 split, fast.
+"""
+import itertools
+
+import numpy as np
+import pytest
+
+from solver import suites
+from solver.pipeline import simulate
+from solver.scene import GridSpec, MeshSettings
+
+MAX_CORRELATION = 0.9
+
+
+@pytest.fixture(scope="module")
+def fields():
+    spec = suites.SuiteSpec(grid=GridSpec(size=(40, 30, 36), spacing=(4.0, 4.0, 4.0)),
+                            mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
+                            n_train=3, n_test=0)
+    mp = pytest.MonkeyPatch()
+    mp.setitem(suites.SUITES, "tiny", spec)
+    try:
+        scenes = suites.split_scenes("tiny", "train")
+    finally:
+        mp.undo()
+    assert [(s.anatomy, s.load, s.seed) for s in scenes] == \
+        [(s.anatomy, s.load, s.seed) for s in suites.split_scenes("pelvis-quick", "train")]
+    out = {}
+    for sc in scenes:
+        case, _, _ = simulate(sc, progress=False)
+        out[sc.case_id] = case
+    return out
+
+
+def test_field_correlation_is_pearson():
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((4, 5, 6, 3))
+    v = np.ones((4, 5, 6), bool)
+    assert suites.field_correlation(a, v, 2.5 * a, v) == pytest.approx(1.0)
+    assert suites.field_correlation(a, v, -a, v) == pytest.approx(-1.0)
+    assert abs(suites.field_correlation(a, v, rng.standard_normal(a.shape), v)) < 0.1
+
+
+def test_no_two_cases_correlate_above_threshold(fields):
+    corr = {(i, j): suites.field_correlation(fields[i].forward, fields[i].valid, fields[j].forward, fields[j].valid)
+            for i, j in itertools.combinations(sorted(fields), 2)}
+    worst = max(corr, key=corr.get)
+    assert len(fields) == 15 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
+
+
+def test_every_case_has_its_own_noise_and_moves(fields):
+    # same anatomy, other case: same noise-free anatomy, different acquisition noise realisations
+    a, b = fields["tiny-c00-exp1"], fields["tiny-c00-exp2"]
+    assert np.array_equal(a.reference_labels, b.reference_labels)
+    dn = (a.reference_image - b.reference_image)[a.reference_labels == 1]
+    assert dn.std() > 5.0  # two independent 8 HU noise fields: std ~ 11 HU
+    for case in fields.values():
+        u = np.linalg.norm(case.forward, axis=-1)[case.valid]
+        assert (u > 1.0).any(), case.case_id
