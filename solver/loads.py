@@ -128,7 +128,8 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
     pr = labels == L.PROSTATE
     xyz = grid.voxel_centers()
     db = float(load.bladder_change_mm)
-    if bl.any() and db != 0.0:
+    shift = np.asarray(getattr(load, "bladder_shift_mm", (0.0, 0.0, 0.0)), float)
+    if bl.any() and (db != 0.0 or load.bladder_base_descent_mm != 0.0 or shift.any()):
         pb = xyz[bl]
         a = np.array([pb[:, 0].mean(), pb[:, 1].mean(), pb[:, 2].min()])
         H = max(float(pb[:, 2].max() - a[2]), 1e-6)
@@ -141,7 +142,7 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
         V_b = np.stack([rate * lat * d[:, 0],
                         rate * load.bladder_anterior_fraction * np.minimum(d[:, 1], 0.0),
                         rate * d[:, 2] - desc], axis=1) @ R.T
-        V_b += np.asarray(getattr(load, "bladder_shift_mm", (0.0, 0.0, 0.0)), float)
+        V_b += shift
         sp = np.asarray(grid.spacing, float)[::-1]
         dist = _sample_scalar(ndimage.distance_transform_edt(~bl, sampling=sp), grid, pts)
         V += V_b * np.exp(-0.5 * (dist / load.bladder_decay_mm) ** 2)[:, None]
