@@ -56,7 +56,7 @@ def demons_inverse_field(reference: np.ndarray, deformed: np.ndarray, grid, iter
     return sitk.GetArrayFromImage(disp).astype(np.float64)
 
 
-def check_case(path: Path, iterations: int = 100) -> CaseResult:
+def check_case(path: Path, iterations: int = 100, sigma_mm: float | None = None) -> CaseResult:
     from solver.bundle import BundleReader
     from solver.scoring import CaseTruth, score_field
 
@@ -65,7 +65,7 @@ def check_case(path: Path, iterations: int = 100) -> CaseResult:
         ref, dfm, stats = b.array("reference/image"), b.array("deformed/image"), b.stats
     zero = score_field(truth, np.zeros(truth.grid.shape + (3,)), "inverse")
     t = time.perf_counter()
-    w = demons_inverse_field(ref, dfm, truth.grid, iterations)
+    w = demons_inverse_field(ref, dfm, truth.grid, iterations, sigma_mm)
     dt = time.perf_counter() - t
     dem = score_field(truth, w, "inverse")
     regions = [r for r in REGIONS if r in zero]
@@ -97,6 +97,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--cases", required=True, help="the cases folder (DATA_DIR/cases)")
     ap.add_argument("--suite", default="pelvis-quick")
     ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--sigma-mm", type=float, default=None,
+                    help="Gaussian smoothing of the Demons field, mm (default: one voxel)")
     ap.add_argument("--out", default="regions_check.json")
     args = ap.parse_args(argv)
     paths = sorted((Path(args.cases) / args.suite).glob("*.h5"))
@@ -104,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict:
         raise SystemExit(f"no bundles under {Path(args.cases) / args.suite}")
     results = []
     for p in paths:
-        r = check_case(p, args.iterations)
+        r = check_case(p, args.iterations, args.sigma_mm)
         results.append(r)
         print(f"{r.case_id}: prostate |u| {r.prostate_mean_u_mm:.2f} mm, moving {100 * r.moving_fraction:.1f}% | "
               + "  ".join(f"{k} zero {r.eps_zero.get(k, float('nan')):.3f} demons {r.eps_demons.get(k, float('nan')):.3f}"
@@ -112,7 +114,7 @@ def main(argv: list[str] | None = None) -> dict:
     ok = all(r.demons_beats_zero.get(k, False) for r in results for k in KEY_REGIONS)
     rank = {reg: {"zero_ranks_first": sum(r.eps_zero[reg] <= r.eps_demons[reg] for r in results if reg in r.eps_zero),
                   "n_cases": sum(reg in r.eps_zero for r in results)} for reg in REGIONS}
-    out = {"suite": args.suite, "iterations": args.iterations, "demons_beats_zero_everywhere": ok,
+    out = {"suite": args.suite, "iterations": args.iterations, "sigma_mm": args.sigma_mm, "demons_beats_zero_everywhere": ok,
            "identity_rank": rank, "cases": [asdict(r) for r in results], "correlation": correlations(paths)}
     Path(args.out).write_text(json.dumps(out, indent=2, sort_keys=True))
     c = out["correlation"]

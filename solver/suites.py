@@ -182,6 +182,8 @@ def _build_one(sc: Scene, out_dir: Path, secret: str | None) -> Path:
     case, _, _ = simulate(sc, progress=False)
     if sc.visibility == "hidden":
         case.suite_secret = secret
+        # stats are copied into the service's database: no seed there (the scene keeps it, in the bundle)
+        case.stats["anatomy"] = {k: v for k, v in (case.stats.get("anatomy") or {}).items() if k != "seed"}
     path = write_bundle(bundle_path(out_dir, sc), case)
     log.info("wrote %s (%.1f s, %d dof)", path, case.stats["timings"]["total"], case.stats["dof"])
     return path

@@ -73,6 +73,9 @@ def test_only_hidden_bundles_carry_the_secret(built):
             assert secret not in json.dumps(b.scene) and secret not in json.dumps(b.stats)
             assert SECRET_ATTR not in json.dumps(b.scene)
             assert secret not in b.case_id and str(b.scene["anatomy"]["seed"]) not in b.case_id
+            # stats go into the service's database: they name no derived seed either
+            for seed in (b.scene["anatomy"]["seed"], b.scene["seed"]):
+                assert str(seed) not in json.dumps(b.stats)
 
 
 def test_rebuild_without_the_secret_gives_other_hidden_cases(built, tmp_path):
