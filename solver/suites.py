@@ -7,7 +7,10 @@ builds both. Each split holds ``n_train`` / ``n_test`` anatomies (patients), and
 experiment 1 (surface-driven), experiment 2 (bladder pressure) and the stability ladder:
 surface loads at the magnitudes ``LADDER`` times the nominal one. Every case draws its own
 load pattern (``solver.load_draws``) and its own acquisition noise, so no case is a rescaled
-copy of another. Case ids are ``<suite>-c<NN>-<tag>`` (NN: the anatomy's index in its split);
+copy of another; while building, a case whose truth field correlates above ``MAX_CORRELATION``
+(Pearson, ``field_correlation``) with one already built in either split gets its load drawn
+again (``redrawn``; the bundle's ``stats["independence"]`` records the redraws and the largest
+correlation). Case ids are ``<suite>-c<NN>-<tag>`` (NN: the anatomy's index in its split);
 they carry no seed.
 
 Seeds. Every seed (anatomy, load draw, noise) is ``case_seed(key, split, anatomy, tag,
@@ -47,6 +50,8 @@ log = logging.getLogger(__name__)
 
 LADDER = (0.5, 2.0, 4.0)
 SECRET_ENV = "PHYSREG_SUITE_SECRET"
+MAX_CORRELATION = 0.9   # no two truth fields of a suite (both splits) correlate above this
+MAX_REDRAWS = 4         # load redraws of a case before it is shipped with a warning
 
 
 class SuiteSecretError(ValueError):
@@ -113,8 +118,20 @@ def split_scenes(name: str, split: str, secret: str | None = None) -> list[Scene
 
         for tag, load, tags in _case_loads(rng_for, spec):
             out.append(Scene(name=f"{suite} case {k:02d} {tag}", case_id=f"{suite}-c{k:02d}-{tag}", load=load,
-                             tags={**tags, "anatomy": k}, seed=case_seed(key, split, k, tag, "noise"), **common))
+                             tags={**tags, "anatomy": k, "case": tag, "draw": 0},
+                             seed=case_seed(key, split, k, tag, "noise"), **common))
     return out
+
+
+def redrawn(sc: Scene, draw: int, secret: str | None = None) -> Scene:
+    """``sc`` with its load drawn again (draw ``draw`` > 0 of its case, same magnitude), all else kept."""
+    from .load_draws import draw_pressure_load, draw_surface_load
+
+    key = secret_key(secret if sc.split == "test" else None)
+    rng = np.random.default_rng(case_seed(key, sc.split, int(sc.tags["anatomy"]), str(sc.tags["case"]), "load", draw))
+    fn = draw_surface_load if sc.load.kind == "surface" else draw_pressure_load
+    load, drawn = fn(rng, magnitude=sc.load.scale)
+    return sc.model_copy(update={"load": load, "tags": {**sc.tags, **drawn, "draw": draw}})
 
 
 def suite_scenes(name: str, secret: str | None = None) -> list[Scene]:
@@ -175,11 +192,45 @@ def default_out_dir() -> Path:
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 
 
-def _build_one(sc: Scene, out_dir: Path, secret: str | None) -> Path:
-    from .bundle import write_bundle
-    from .pipeline import bundle_path, simulate
+def _simulate_independent(sc: Scene, secret: str | None, accepted: dict):
+    """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
+    redraw its load (at most ``MAX_REDRAWS`` times). Returns (case, scene used)."""
+    from .pipeline import simulate
 
-    case, _, _ = simulate(sc, progress=False)
+    for draw in range(MAX_REDRAWS + 1):
+        cand = sc if draw == 0 else redrawn(sc, draw, secret)
+        case, _, _ = simulate(cand, progress=False)
+        corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
+        worst = max(corr, key=corr.get) if corr else None
+        if worst is None or corr[worst] <= MAX_CORRELATION:
+            break
+        log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw,
+                 corr[worst], worst)
+    case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "max_correlation_with": worst,
+                                  "max_correlation": corr[worst] if worst else None, "compared_with": len(corr)}
+    if worst is not None and corr[worst] > MAX_CORRELATION:
+        case.stats.setdefault("warnings", []).append(
+            f"field correlates {corr[worst]:.3f} with {worst} after {MAX_REDRAWS} redraws")
+    return case, cand
+
+
+def _remember(accepted: dict, path: Path) -> None:
+    """Add an existing bundle's truth field to the cases new ones are compared with (unreadable: skipped)."""
+    from .bundle import BundleError, BundleReader
+
+    try:
+        with BundleReader(path) as b:
+            accepted[b.case_id] = (b.array("truth/forward"), b.array("truth/valid").astype(bool))
+    except (BundleError, OSError, KeyError):
+        log.warning("%s: unreadable, not compared for independence", path.name)
+
+
+def _build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict) -> Path:
+    from .bundle import write_bundle
+    from .pipeline import bundle_path
+
+    case, sc = _simulate_independent(sc, secret, accepted)
+    accepted[sc.case_id] = (case.forward, case.valid)
     if sc.visibility == "hidden":
         case.suite_secret = secret
         # stats are copied into the service's database: no seed there (the scene keeps it, in the bundle)
@@ -205,15 +256,17 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
     log.info("hidden split %s-test: secret %s", name, source)
     scenes = split_scenes(name, "train") + split_scenes(name, "test", secret)
     built, skipped, failed = [], [], []
+    accepted: dict = {}  # case id -> (forward, valid) of the suite's cases so far (both splits)
     t0 = time.perf_counter()
     for sc in tqdm(scenes, desc=name, unit="case", disable=not progress):
         path = bundle_path(out_dir, sc)
         if path.exists() and not force:
             skipped.append(sc.case_id)
+            _remember(accepted, path)
             continue
         t = time.perf_counter()
         try:
-            _build_one(sc, out_dir, secret)
+            _build_one(sc, out_dir, secret, accepted)
         except Exception as exc:  # keep building the rest; report it
             log.exception("case %s failed", sc.case_id)
             failed.append({"case_id": sc.case_id, "error": f"{type(exc).__name__}: {exc}"})

@@ -116,7 +116,8 @@ def test_environment_secret_and_its_conflicts(built, monkeypatch):
     assert suites.resolve_secret(hidden, force=False) == (secret, "environment")
     recorded = {BundleReader(p).scene["case_id"]: BundleReader(p).scene for p in hidden.glob("*.h5")}
     for sc in suites.split_scenes("tiny", "test", secret):  # the same scenes, hence the same cases
-        assert sc.resolved() == recorded[sc.case_id]
+        draw = recorded[sc.case_id]["tags"]["draw"]      # > 0: its load was drawn again (independence)
+        assert (sc if draw == 0 else suites.redrawn(sc, draw, secret)).resolved() == recorded[sc.case_id]
     monkeypatch.setenv(suites.SECRET_ENV, "another")
     with pytest.raises(suites.SuiteSecretError, match="differs") as e:
         suites.resolve_secret(hidden, force=False)
