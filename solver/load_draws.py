@@ -75,3 +75,37 @@ def draw_pressure_load(rng: np.random.Generator, magnitude: float = 1.0) -> tupl
     g = d / np.linalg.norm(d) * rng.uniform(0.6, 1.0) * PRESSURE_GRADIENT_MAX
     return PressureLoad(bladder_pressure_kPa=p, gradient_per_mm=tuple(float(v) for v in g),
                         scale=float(magnitude)), {}
+
+
+def match_available() -> bool:
+    """Whether this build has the anatomy generator's day-2 match load (``scene.MatchLoad``)."""
+    from . import scene
+    return hasattr(scene, "MatchLoad")
+
+
+def draw_day2_load(rng: np.random.Generator, magnitude: float = 1.0):
+    """(experiment 1 as the paper's section 3.1: a ``MatchLoad`` to the same patient redrawn at a drawn day-2
+    filling, tags). Needs ``scene.MatchLoad`` (see ``match_available``).
+
+    The bladder fills (60 %) or voids by 20 to 80 mL from the day-1 volume of ``scene.Filling``; the
+    rectum distends by 4 to 12 mm over 40 to 90 mm centred -15 to +30 mm from the prostate, with a
+    drawn gas fraction and gas/stool pattern; ``magnitude`` is the load's scale.
+    """
+    from .scene import Filling, MatchLoad
+
+    day1 = Filling()
+    filling = bool(rng.uniform() < 0.6)
+    dv = (1.0 if filling else -1.0) * float(rng.uniform(20.0, 80.0))
+    day2 = Filling(bladder_volume_ml=float(np.clip(day1.bladder_volume_ml + dv, 40.0, 600.0)),
+                   rectum_distension_mm=float(rng.uniform(4.0, 12.0)),
+                   rectum_distension_center_mm=float(rng.uniform(-15.0, 30.0)),
+                   rectum_distension_length_mm=float(rng.uniform(40.0, 90.0)),
+                   rectum_gas=float(rng.uniform(0.05, 0.6)), content_seed=int(rng.integers(0, 2**31 - 1)))
+    return MatchLoad(day2=day2, scale=float(magnitude)), {"bladder": "filling" if filling else "voiding",
+                                                          "rectal_content": "day-2 anatomy"}
+
+
+def draw_for(kind: str):
+    """The draw function of a load kind (``surface``, ``pressure``, ``match``)."""
+    return {"surface": draw_surface_load, "pressure": draw_pressure_load, "match": draw_day2_load}[kind]
+

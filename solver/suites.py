@@ -4,7 +4,9 @@ A suite ``NAME`` is a public training split; its hidden test split is its own su
 ``NAME-test`` (the service hides a whole suite as soon as one of its cases is hidden, so the
 public split stays downloadable only if the two live apart). ``physreg build-suite NAME``
 builds both. Each split holds ``n_train`` / ``n_test`` anatomies (patients), and per anatomy
-experiment 1 (surface-driven), experiment 2 (bladder pressure) and the stability ladder:
+experiment 1 (the paper's section 3.1: bladder and rectum matched to the same patient redrawn
+by the anatomy generator at a drawn day-2 filling, where this build has ``scene.MatchLoad``;
+else a drawn parametric surface load), experiment 2 (bladder pressure) and the stability ladder:
 surface loads at the magnitudes ``LADDER`` times the nominal one. Every case draws its own
 load pattern (``solver.load_draws``) and its own acquisition noise, so no case is a rescaled
 copy of another; while building, a case whose truth field correlates above ``MAX_CORRELATION``
@@ -89,10 +91,11 @@ def case_seed(key: bytes, *parts) -> int:
 
 def _case_loads(rng_for, spec: SuiteSpec) -> list[tuple[str, object, dict]]:
     """(tag, load, tags) of one anatomy's cases; ``rng_for(tag)`` is the case's load generator."""
-    from .load_draws import draw_pressure_load, draw_surface_load
+    from .load_draws import draw_day2_load, draw_pressure_load, draw_surface_load, match_available
 
+    exp1 = draw_day2_load if match_available() else draw_surface_load  # the paper's section 3.1 where it exists
     cases = []
-    for tag, draw, mag, tags in ([("exp1", draw_surface_load, 1.0, {"experiment": "exp1", "ladder_scale": 1.0}),
+    for tag, draw, mag, tags in ([("exp1", exp1, 1.0, {"experiment": "exp1", "ladder_scale": 1.0}),
                                   ("exp2", draw_pressure_load, 1.0, {"experiment": "exp2"})]
                                  + [(f"ladder-x{s:g}", draw_surface_load, s, {"experiment": "exp1", "ladder_scale": s})
                                     for s in spec.ladder]):
@@ -125,12 +128,11 @@ def split_scenes(name: str, split: str, secret: str | None = None) -> list[Scene
 
 def redrawn(sc: Scene, draw: int, secret: str | None = None) -> Scene:
     """``sc`` with its load drawn again (draw ``draw`` > 0 of its case, same magnitude), all else kept."""
-    from .load_draws import draw_pressure_load, draw_surface_load
+    from .load_draws import draw_for
 
     key = secret_key(secret if sc.split == "test" else None)
     rng = np.random.default_rng(case_seed(key, sc.split, int(sc.tags["anatomy"]), str(sc.tags["case"]), "load", draw))
-    fn = draw_surface_load if sc.load.kind == "surface" else draw_pressure_load
-    load, drawn = fn(rng, magnitude=sc.load.scale)
+    load, drawn = draw_for(sc.load.kind)(rng, magnitude=sc.load.scale)
     return sc.model_copy(update={"load": load, "tags": {**sc.tags, **drawn, "draw": draw}})
 
 

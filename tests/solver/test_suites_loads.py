@@ -112,3 +112,18 @@ def test_pressure_gradient_total_force_is_p_volume_g(anat):
                                  PressureLoad(bladder_pressure_kPa=p0, gradient_per_mm=tuple(g))).force
     np.testing.assert_allclose(uniform.reshape(-1, 3).sum(axis=0), 0.0, atol=1e-9 * np.abs(uniform).sum())
     np.testing.assert_allclose(graded.reshape(-1, 3).sum(axis=0), p0 * V * g, rtol=1e-9)
+
+
+def test_day2_draws_when_the_generator_has_them():
+    from solver.load_draws import draw_day2_load, match_available
+    from solver.suites import split_scenes
+
+    if not match_available():
+        pytest.skip("this build has no day-2 match load (scene.MatchLoad)")
+    from solver.scene import Filling
+    loads = [draw_day2_load(np.random.default_rng(k))[0] for k in range(20)]
+    day1 = Filling().bladder_volume_ml
+    assert all(20.0 <= abs(l.day2.bladder_volume_ml - day1) <= 80.0 for l in loads)
+    assert len({l.day2.content_seed for l in loads}) == 20
+    exp1 = [s for s in split_scenes("pelvis-quick", "train") if s.tags["case"] == "exp1"]
+    assert all(s.load.kind == "match" for s in exp1)
