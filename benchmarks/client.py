@@ -1,6 +1,6 @@
 """Participant client over HTTP (``physreg submit``): the service's only way in for benchmarks/.
 
-    physreg submit --case pelvis-quick-s0-exp1 --method my-demons --field disp.nii.gz --wait
+    physreg submit --case pelvis-quick-c00-exp1 --method my-demons --field disp.nii.gz --wait
 
 The token comes from ``--token`` or ``$PHYSREG_TOKEN``. Server errors are shown as the
 server's own JSON message and hint, and the command exits non-zero.

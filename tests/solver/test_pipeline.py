@@ -85,7 +85,7 @@ def test_valid_mask_is_exactly_the_meshed_elastic_voxels(surface_case):
     assert np.array_equal(b.valid, (ti >= 0) & np.isin(b.reference_labels, elastic_ids))
     scored = set(b.stats["truth_self_score"])
     elastic_present = {sc.materials[lid].name for lid in elastic_ids if (b.valid & (b.reference_labels == lid)).any()}
-    assert scored == elastic_present | {"domain"}
+    assert scored == elastic_present | {"domain", "periprostatic", "moving"}  # + the derived regions
     assert "bone" not in scored and "bladder_lumen" not in scored and "outside" not in scored
 
 
