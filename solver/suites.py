@@ -194,9 +194,13 @@ def default_out_dir() -> Path:
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 
 
-def _simulate_independent(sc: Scene, secret: str | None, accepted: dict):
+def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
-    redraw its load (at most ``MAX_REDRAWS`` times). Returns (case, scene used)."""
+    redraw its load (at most ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
+
+    ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built so far; the
+    caller adds this one.
+    """
     from .pipeline import simulate
 
     for draw in range(MAX_REDRAWS + 1):
@@ -231,7 +235,7 @@ def _build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict) -> 
     from .bundle import write_bundle
     from .pipeline import bundle_path
 
-    case, sc = _simulate_independent(sc, secret, accepted)
+    case, sc = simulate_independent(sc, secret, accepted)
     accepted[sc.case_id] = (case.forward, case.valid)
     if sc.visibility == "hidden":
         case.suite_secret = secret

@@ -2,7 +2,7 @@
 import pytest
 
 from solver import suites
-from solver.scene import PressureLoad, SurfaceLoad
+from solver.scene import PressureLoad
 
 
 @pytest.mark.parametrize("name", sorted(suites.SUITES))
@@ -22,11 +22,11 @@ def test_suite_structure(name):
     kinds = [s.load.kind for s in scenes]
     assert kinds.count("pressure") == spec.n_train + spec.n_test
     # loads are drawn per case: no two surface loads of a suite are equal up to their scale
-    shapes = [s.load.model_copy(update={"scale": 1.0}) for s in scenes if isinstance(s.load, SurfaceLoad)]
+    shapes = [s.load.model_copy(update={"scale": 1.0}) for s in scenes if s.load.kind != "pressure"]
     assert len({l.model_dump_json() for l in shapes}) == len(shapes)
     press = [s.load for s in scenes if isinstance(s.load, PressureLoad)]
     assert len({l.model_dump_json() for l in press}) == len(press)
-    assert sorted({s.load.scale for s in scenes if s.load.kind == "surface"}) == sorted({1.0, *spec.ladder})
+    assert sorted({s.load.scale for s in scenes if s.tags["experiment"] == "exp1"}) == sorted({1.0, *spec.ladder})
 
 
 def test_public_split_is_the_same_patients_at_both_resolutions():

@@ -2,7 +2,8 @@
 
 The public split's draws do not depend on the suite's grid (solver.suites), so a suite of three
 anatomies on a small 4 mm ROI with one mesh level simulates the very loads and anatomies of the
-public pelvis-quick / pelvis-v1 split, fast.
+public pelvis-quick / pelvis-v1 split, fast, through the procedure build_suite ships them with
+(a case too close to an earlier one gets its load drawn again).
 """
 import itertools
 
@@ -10,7 +11,6 @@ import numpy as np
 import pytest
 
 from solver import suites
-from solver.pipeline import simulate
 from solver.scene import GridSpec, MeshSettings
 
 MAX_CORRELATION = 0.9
@@ -29,10 +29,11 @@ def fields():
         mp.undo()
     assert [(s.anatomy, s.load, s.seed) for s in scenes] == \
         [(s.anatomy, s.load, s.seed) for s in suites.split_scenes("pelvis-quick", "train")]
-    out = {}
+    out, accepted = {}, {}
     for sc in scenes:
-        case, _, _ = simulate(sc, progress=False)
-        out[sc.case_id] = case
+        case, used = suites.simulate_independent(sc, None, accepted)
+        accepted[used.case_id] = (case.forward, case.valid)
+        out[used.case_id] = case
     return out
 
 
@@ -50,6 +51,14 @@ def test_no_two_cases_correlate_above_threshold(fields):
             for i, j in itertools.combinations(sorted(fields), 2)}
     worst = max(corr, key=corr.get)
     assert len(fields) == 15 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
+    for case in fields.values():  # what each case records about it
+        ind = case.stats["independence"]
+        assert ind["threshold"] == MAX_CORRELATION and ind["redraws"] <= suites.MAX_REDRAWS
+        assert ind["max_correlation"] is None or ind["max_correlation"] <= MAX_CORRELATION
+    # the redraw is what keeps it so: a load drawn again is another load
+    sc = suites.split_scenes("pelvis-quick", "train")[0]
+    assert suites.redrawn(sc, 1).load != sc.load and suites.redrawn(sc, 1).tags["draw"] == 1
+    assert suites.redrawn(sc, 1) == suites.redrawn(sc, 1)
 
 
 def test_every_case_has_its_own_noise_and_moves(fields):
