@@ -95,13 +95,24 @@ def _render(factory, q: lb.Query, fmt: str) -> tuple[bytes, int, int | None]:
     return Leaderboard(**board).model_dump_json().encode(), score_gen, suite_gen
 
 
+def _region_doc() -> str:
+    from solver.scoring import REGIONS
+
+    return ("a scored region: each organ of the case's label table (e.g. prostate, bladder, rectum), or "
+            + "; ".join(f"`{r.name}`: {r.description}" for r in REGIONS.values())
+            + ". An unknown region is a 422 listing the suite's regions.")
+
+
+REGION_DOC = _region_doc()
+
+
 @router.get("", response_model=Leaderboard, summary="Per-method aggregates over a suite's cases (JSON or CSV)",
             responses={200: {"content": {"text/csv": {"example": CSV_EXAMPLE}}},
                        403: {"model": ErrorResponse}, 404: {"model": ErrorResponse},
                        422: {"model": ErrorResponse}})
 async def get_leaderboard(request: Request, factory: SessionFactoryDep,
                           suite: str = Query(..., examples=["pelvis-v1"]),
-                          region: str = Query("domain", examples=["prostate"]),
+                          region: str = Query("domain", examples=["prostate"], description=REGION_DOC),
                           metric: str = Query("eps_abs", description="a METRICS name, or name_stat such as "
                                               "eps_abs_mean", examples=["eps_abs"]),
                           stat: Literal["mean", "std", "median", "p95", "max"] = "mean",

@@ -160,7 +160,12 @@ def leaderboard_page(suite: str, session: SessionDep, region: str = "prostate", 
         notes.append("Truth uncertainty: " + escape(main["uncertainty_note"]) + ".")
     if not main["per_case_visible"]:
         notes.append("Hidden suite: rounded aggregates only (README, Hidden-suite policy).")
-    html = (f"<h1>{escape(suite)}</h1>{picker}" + "".join(f"<p class='note'>{n}</p>" for n in notes) +
+    from solver.scoring import REGIONS
+
+    region_doc = "".join(f"<li><b>{escape(r.name)}</b>: {escape(r.description)}</li>" for r in REGIONS.values())
+    notes.append("Regions: each organ of the label table (prostate, bladder and rectal walls, tissues), and"
+                 f"<ul>{region_doc}</ul>")
+    html = (f"<h1>{escape(suite)}</h1>{picker}" + "".join(f"<div class='note'>{n}</div>" for n in notes) +
             f"<table class='board'><thead><tr>{ths}</tr></thead><tbody>{''.join(body)}</tbody></table>"
             f"<p><a href='{escape(csv_url)}'>CSV</a> · <a href='/api/v1/leaderboard?suite={escape(suite)}'>JSON</a></p>"
             f"<h2>Speed against accuracy</h2>{_speed_chart(main)}"
