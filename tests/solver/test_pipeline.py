@@ -216,9 +216,13 @@ def test_truth_uncertainty_per_scored_region(surface_case):
     assert set(u) == set(self_score) and "prostate" in u
     chosen = next(lv for lv in s["discretization"]["levels"]
                   if lv["fine_voxels"] == s["discretization"]["chosen_fine_voxels"])
+    box, disc = s["box_sensitivity"]["regions"], chosen["region_estimates_mm"]
     for r, v in u.items():
         assert v == pytest.approx(max(x for x in parts[r].values() if x is not None))
-        assert v >= self_score[r]["p95"] and v >= s["box_sensitivity"]["regions"][r]["mean"]
-        assert v >= chosen["region_estimates_mm"][r]
+        # a region without its own box or discretization figure (periprostatic, moving: defined by
+        # distance and motion, not by a label) takes the largest of the regions that have one
+        assert v >= self_score[r]["p95"]
+        assert v >= box[r]["mean"] if r in box else v >= max(b["mean"] for b in box.values())
+        assert v >= disc[r] if r in disc else v >= max(disc.values())
     assert s["discretization_estimate_kind"].startswith("uniform refinement")
     assert s["box_sensitivity"]["growth_mm"] == 32.0 and s["mesh"]["box_margin_mm"] == BOX
