@@ -205,7 +205,7 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
 
     for draw in range(MAX_REDRAWS + 1):
         cand = sc if draw == 0 else redrawn(sc, draw, secret)
-        case, _, _ = simulate(cand, progress=False)
+        case = simulate(cand, progress=False).case
         corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
         worst = max(corr, key=corr.get) if corr else None
         if worst is None or corr[worst] <= MAX_CORRELATION:
