@@ -1,25 +1,31 @@
-"""Participant client over HTTP (``physreg submit``): the service's only way in for benchmarks/.
+"""Participant client over the public HTTP API (``physreg submit`` / ``physreg run-reference``).
 
     physreg submit --case pelvis-quick-s0-exp1 --method my-demons --field disp.nii.gz --wait
+    physreg run-reference demons --suite pelvis-quick --params '{"iterations": 80}'
 
-The token comes from ``--token`` or ``$PHYSREG_TOKEN``. Server errors are shown as the
-server's own JSON message and hint, and the command exits non-zero.
+The only way benchmarks/ talks to the service. Case images are downloaded once into a cache
+(``$PHYSREG_CACHE`` or ``~/.cache/physreg``) keyed by server, case and a fingerprint of the
+case record, so that a rebuilt case with the same id is downloaded again. Server errors are
+raised as :class:`SubmitError` carrying the server's JSON code, message and hint.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 
 log = logging.getLogger(__name__)
 
 FINAL = ("scored", "failed")
+DEFAULT_URL = "http://127.0.0.1:8000"
+IMAGES = ("reference.nii.gz", "deformed.nii.gz")
 
 
 class SubmitError(RuntimeError):
@@ -28,11 +34,37 @@ class SubmitError(RuntimeError):
         self.status, self.code, self.message, self.hint = status, code, message, hint
 
 
+def default_cache() -> Path:
+    return Path(os.environ.get("PHYSREG_CACHE") or Path.home() / ".cache" / "physreg")
+
+
+class _ProgressReader:
+    """A file wrapper that advances a tqdm bar as httpx reads the upload body."""
+
+    def __init__(self, fh, bar):
+        self.fh, self.bar = fh, bar
+
+    def read(self, n: int = -1) -> bytes:
+        b = self.fh.read(n)
+        self.bar.update(len(b))
+        return b
+
+    def __getattr__(self, name):
+        return getattr(self.fh, name)
+
+
+def _bar(total: int | None, desc: str, progress: bool):
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="B", unit_scale=True, unit_divisor=1024, disable=not progress,
+                leave=False)
+
+
 @dataclass
 class Client:
-    url: str = "http://127.0.0.1:8000"
+    url: str = DEFAULT_URL
     token: str | None = None
     timeout_s: float = 120.0
+    progress: bool = False
 
     def _http(self) -> httpx.Client:
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else {}
@@ -49,22 +81,86 @@ class Client:
                               err.get("hint", ""))
         return r.json()
 
+    def get(self, path: str, **params) -> dict | list:
+        with self._http() as http:
+            return self._check(http.get(path, params=params or None))
+
+    # -- reading ------------------------------------------------------------
+    def suite(self, name: str) -> dict:
+        """``GET /api/v1/suites/{name}``: the suite and its cases."""
+        return self.get(f"/api/v1/suites/{name}")
+
+    def case(self, case_id: str) -> dict:
+        return self.get(f"/api/v1/cases/{case_id}")
+
+    def leaderboard(self, suite: str, **params) -> dict:
+        return self.get("/api/v1/leaderboard", suite=suite, **params)
+
+    def download_case(self, case_id: str, cache: Path | None = None, names=IMAGES) -> dict[str, Path]:
+        """Public files of a case, from the cache when the case record is unchanged."""
+        case = self.case(case_id)
+        stamp = json.dumps({k: case.get(k) for k in ("grid", "magnitude_mm", "solver_version", "load_scale",
+                                                     "truth_self_score")}, sort_keys=True)
+        server = urlsplit(self.url).netloc.replace(":", "_") or "local"
+        folder = (cache or default_cache()) / server / case_id / hashlib.sha1(stamp.encode()).hexdigest()[:12]
+        folder.mkdir(parents=True, exist_ok=True)
+        out = {}
+        for name in names:
+            path = folder / name
+            if not path.exists():
+                if name not in case["files"]:
+                    raise SubmitError(404, "unknown_file", f"case {case_id} serves no {name}",
+                                      "available: " + ", ".join(case["files"]))
+                self._download(case["files"][name], path)
+            out[name] = path
+        return out
+
+    def _download(self, href: str, path: Path) -> None:
+        tmp = path.with_suffix(path.suffix + ".part")
+        with self._http() as http, http.stream("GET", href) as r:
+            if r.status_code >= 400:
+                r.read()
+                self._check(r)
+            total = int(r.headers.get("content-length") or 0) or None
+            with open(tmp, "wb") as fh, _bar(total, f"download {path.name}", self.progress) as bar:
+                for chunk in r.iter_bytes(1 << 16):
+                    fh.write(chunk)
+                    bar.update(len(chunk))
+        tmp.replace(path)
+
+    # -- writing ------------------------------------------------------------
+    def create_method(self, name: str, description: str = "", parameters: dict | None = None,
+                      version: str = "") -> dict:
+        """Create the method with its parameters; if the team has it already, check they agree."""
+        body = {"name": name, "description": description, "parameters": parameters or {}, "version": version}
+        with self._http() as http:
+            r = http.post("/api/v1/methods", json=body)
+        if r.status_code != 409:
+            return self._check(r)
+        same = [m for m in self.get("/api/v1/methods") if m["name"] == name and m["parameters"] == (parameters or {})]
+        if not same:
+            raise SubmitError(409, "method_exists", f"method {name!r} exists with other parameters",
+                              "pass --name to submit these parameters as another method")
+        return same[0]
+
     def submit(self, case_id: str, method: str, field: str | os.PathLike, convention: str = "inverse",
                frame: str = "lps", units: str = "mm", runtime_s: float | None = None) -> dict:
+        """Upload a field (progress bar when ``progress``); returns the 202/200 body."""
         path = Path(field)
         data = {"method": method, "convention": convention, "frame": frame, "units": units}
         if runtime_s is not None:
             data["runtime_s"] = str(runtime_s)
-        with self._http() as http, open(path, "rb") as fh:
+        with self._http() as http, open(path, "rb") as fh, \
+                _bar(path.stat().st_size, f"upload {case_id}", self.progress) as bar:
             r = http.post(f"/api/v1/cases/{case_id}/submissions", data=data,
-                          files={"field": (path.name, fh, "application/octet-stream")})
+                          files={"field": (path.name, _ProgressReader(fh, bar), "application/octet-stream")})
         return self._check(r)
 
     def submission(self, submission_id: int) -> dict:
-        with self._http() as http:
-            return self._check(http.get(f"/api/v1/submissions/{submission_id}"))
+        return self.get(f"/api/v1/submissions/{submission_id}")
 
     def wait(self, submission_id: int, timeout_s: float = 600.0, interval_s: float = 0.5) -> dict:
+        """Poll until the submission is scored or failed."""
         t_end = time.monotonic() + timeout_s
         while True:
             body = self.submission(submission_id)
@@ -75,30 +171,36 @@ class Client:
             time.sleep(interval_s)
 
 
+def warning_lines(body: dict) -> list[str]:
+    """A submission's warnings in plain words."""
+    out = []
+    for w in body.get("warnings") or []:
+        out.append(w.get("message", json.dumps(w)) if isinstance(w, dict) else str(w))
+    return out
+
+
+def format_scores(body: dict, regions=("prostate", "domain")) -> list[str]:
+    """Lines ``region eps_abs mean/p95, eps_rel, folding`` of a scored submission, then its warnings."""
+    lines = [f"submission {body['id']} {body.get('case_id', '')} {body.get('method', '')}: {body['status']}"
+             + (f" ({body['error']})" if body.get("error") else "")]
+    scores = body.get("scores") or {}
+    for region in [r for r in regions if r in scores] + [r for r in scores if r not in regions]:
+        m = scores[region]
+        e = m.get("eps_abs", {})
+        if e.get("mean") is None:
+            continue
+        rel = (m.get("eps_rel") or {}).get("mean")
+        fold = (m.get("fold_fraction") or {}).get("mean")
+        lines.append(f"  {region:<14} eps_abs mean {e['mean']:.3f} mm  p95 {e['p95']:.3f} mm"
+                     + (f"  eps_rel {rel:.3f}" if rel is not None else "")
+                     + (f"  folding {100 * fold:.2f}%" if fold is not None else ""))
+    if body.get("scores_hidden"):
+        lines.append("  scores hidden (hidden suite, not released)")
+    lines += [f"  warning: {w}" for w in warning_lines(body)]
+    return lines
+
+
 def client_command(args) -> int:
-    if args.command != "submit":
-        print("physreg run-reference: the reference methods are not part of this release yet", file=sys.stderr)
-        return 2
-    token = args.token or os.environ.get("PHYSREG_TOKEN")
-    if not token:
-        print("physreg submit: no token; pass --token or set PHYSREG_TOKEN "
-              "(physreg admin create-team NAME prints one)", file=sys.stderr)
-        return 2
-    client = Client(args.url, token)
-    try:
-        body = client.submit(args.case, args.method, args.field, args.convention, args.frame, args.units,
-                             args.runtime_s)
-        if args.wait:
-            body = client.wait(body["id"])
-    except (SubmitError, TimeoutError, httpx.HTTPError, OSError) as exc:
-        print(f"physreg submit: {exc}", file=sys.stderr)
-        return 1
-    if args.json:
-        sys.stdout.write(json.dumps(body, sort_keys=True) + "\n")
-    else:
-        print(f"submission {body['id']}: {body['status']}")
-        for region, metrics in (body.get("scores") or {}).items():
-            e = metrics.get("eps_abs", {})
-            if e.get("mean") is not None:
-                print(f"  {region:<12} eps_abs mean {e['mean']:.3f} mm  p95 {e['p95']:.3f} mm")
-    return 1 if body.get("status") == "failed" else 0
+    """Compatibility entry for service/cli.py until the plug-in loader lands."""
+    from .cli import run_reference_command, submit_command
+    return submit_command(args) if args.command == "submit" else run_reference_command(args)

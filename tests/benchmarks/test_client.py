@@ -26,14 +26,29 @@ def _free_port() -> int:
 
 
 def _cli(env, *args, check=True):
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=120, check=check)
+    """``physreg`` itself for admin; the benchmarks plug-in for the participant commands."""
+    module = "benchmarks.cli" if args[0] in ("submit", "run-reference") else "service.cli"
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=300, check=check)
+
+
+def smooth_affine_case(case_id):
+    """The analytic affine case with a smooth reference image and its deformed image warped through
+    the exact inverse, so that a registration has something to find."""
+    from scipy import ndimage
+
+    from solver.imaging import warp_image
+    case = affine_case(case_id)
+    img = ndimage.gaussian_filter(np.random.default_rng(1).normal(size=case.grid.shape), 2.0) * 400.0
+    case.reference_image = img.astype(np.float32)
+    case.deformed_image = warp_image(img, case.inverse, case.grid)
+    return case
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     data = tmp_path_factory.mktemp("data")
-    case = affine_case("client-1")
+    case = smooth_affine_case("client-1")
     case.suite = "clienttest"
     case.scene = {"suite": "clienttest", "case_id": "client-1", "split": "train", "visibility": "public",
                   "load": {"kind": "surface", "scale": 1.0}}
@@ -93,3 +108,47 @@ def test_submit_reports_the_servers_error_and_exits_non_zero(server, tmp_path):
     r = _cli(env, "submit", "--url", server["url"], "--case", "client-1", "--method", "m", "--field", str(bad),
              check=False)
     assert r.returncode == 2 and "PHYSREG_TOKEN" in r.stderr
+
+
+def _run_reference(server, tmp_path, method, params=None, check=True):
+    args = ["run-reference", method, "--url", server["url"], "--token", server["token"], "--suite", "clienttest",
+            "--cache", str(tmp_path / "cache"), "--json"]
+    if params:
+        args += ["--params", json.dumps(params)]
+    r = _cli(server["env"], *args, check=False)
+    assert not check or r.returncode == 0, r.stderr
+    return r
+
+
+def test_run_reference_identity_scores_mean_displacement_and_demons_beats_it(server, tmp_path):
+    ident = json.loads(_run_reference(server, tmp_path, "identity").stdout)["submissions"][0]
+    assert ident["status"] == "scored"
+    p = ident["scores"]["prostate"]
+    assert p["eps_abs"]["mean"] == pytest.approx(p["truth_disp"]["mean"], rel=1e-6)  # zero field: ε = |u|
+    out = json.loads(_run_reference(server, tmp_path, "demons", {"iterations": 30, "levels": 2}).stdout)
+    dem = out["submissions"][0]
+    assert dem["status"] == "scored" and dem["runtime_s"] > 0
+    assert dem["scores"]["prostate"]["eps_abs"]["mean"] < 0.5 * p["eps_abs"]["mean"]
+    # the parameters travel with the method, and non-default ones get their own method name
+    assert out["name"].startswith("demons-") and out["name"] == dem["method"]
+    meth = next(m for m in httpx.get(server["url"] + "/api/v1/methods").json() if m["name"] == out["name"])
+    assert meth["parameters"]["iterations"] == 30 and meth["parameters"]["method"] == "demons"
+
+
+def test_run_reference_downloads_once_into_the_cache(server, tmp_path):
+    _run_reference(server, tmp_path, "identity")
+    files = sorted((tmp_path / "cache").rglob("*.nii.gz"))
+    assert [f.name for f in files] == ["deformed.nii.gz", "reference.nii.gz"]
+    stamps = [f.stat().st_mtime_ns for f in files]
+    again = json.loads(_run_reference(server, tmp_path, "identity").stdout)["submissions"][0]
+    assert [f.stat().st_mtime_ns for f in files] == stamps
+    assert again["status"] == "scored"
+
+
+def test_run_reference_refuses_bad_params_and_unknown_methods(server, tmp_path):
+    r = _run_reference(server, tmp_path, "demons", {"iterations": -3}, check=False)
+    assert r.returncode == 1 and "iterations" in r.stderr
+    r = _run_reference(server, tmp_path, "demons", {"iteration": 3}, check=False)
+    assert r.returncode == 1 and "iteration" in r.stderr
+    r = _run_reference(server, tmp_path, "no-such-method", check=False)
+    assert r.returncode == 1 and "viscous-fluid" in r.stderr
