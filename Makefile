@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PHYSREG_DATA_DIR ?= ./data
 export PHYSREG_DATA_DIR
 
-.PHONY: setup run test verify bench clean
+.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed
 
 $(BIN)/physreg: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,27 @@ test: setup
 
 verify: setup
 	$(BIN)/physreg verify
+
+# CI scoring gate: reference methods scored over HTTP by a live service (benchmarks/ci_reference.py)
+ci-reference: setup
+	$(BIN)/python -m benchmarks.ci_reference $(ARGS)
+
+# the same run, rewriting benchmarks/baselines/pelvis-quick.json (commit it on its own, reviewed)
+ci-baseline: setup
+	$(BIN)/python -m benchmarks.ci_reference --update-baseline $(ARGS)
+
+# experiments: JSON + PNG/Markdown under results/ (ARGS="--suite pelvis-quick" for speed)
+table1: setup
+	$(BIN)/python -m benchmarks.experiments.table1 $(ARGS)
+
+speed-accuracy: setup
+	$(BIN)/python -m benchmarks.experiments.speed_accuracy $(ARGS)
+
+stability: setup
+	$(BIN)/python -m benchmarks.experiments.stability $(ARGS)
+
+fluid-speed: setup
+	$(BIN)/python -m benchmarks.fluid_speed $(ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

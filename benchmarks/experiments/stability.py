@@ -1,0 +1,138 @@
+"""Stability where methods fail: error against load magnitude (the suite's ladder ×0.5, ×1, ×2, ×4
+and beyond, while the FEM stays valid) and against added image noise, per method.
+
+    python -m benchmarks.experiments.stability [--suite pelvis-quick] [--beyond 6 8] [--noise 0 10 25 50 100 200]
+
+Failure (issue 8): prostate ε_abs > 50 % of the prostate's mean |u|, or folding > 1 % of the domain's
+voxels, or a non-finite field; a method that raises or times out fails with its reason. Reported per
+method: the smallest magnitude at which it fails. Cases beyond ×4 are built into
+``<out>/cases/<suite>-beyond`` (never into the served data dir); a case whose FEM build fails ends
+the ladder there, and that is reported too.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from .common import FAIL_FOLD, FAIL_REL, ensure_cases, failure, trial, write_json
+
+METHODS = ("demons", "diffeomorphic-demons", "level-set", "viscous-fluid", "fluid-like-demons")
+
+
+def ladder_cases(suite: str, data_dir: str, out: Path, beyond: list[float]) -> tuple[list, list]:
+    """[(scale, bundle)] of the load ladder, and [(scale, reason)] of builds that failed beyond it."""
+    from solver.pipeline import build_case, bundle_path
+    from solver.scene import SurfaceLoad
+    from solver.suites import suite_scenes
+    ids = {0.5: f"{suite}-s0-ladder-x0.5", 1.0: f"{suite}-s0-exp1", 2.0: f"{suite}-s0-ladder-x2",
+           4.0: f"{suite}-s0-ladder-x4"}
+    bundles = ensure_cases(data_dir, suite, list(ids.values()))
+    rungs = [(s, bundles[cid]) for s, cid in ids.items()]
+    exp1 = next(sc for sc in suite_scenes(suite) if sc.case_id == ids[1.0])
+    invalid = []
+    for s in beyond:
+        sc = exp1.model_copy(update={"case_id": f"{suite}-s0-ladder-x{s:g}", "suite": f"{suite}-beyond",
+                                     "name": f"{exp1.name} x{s:g}", "load": SurfaceLoad(scale=s),
+                                     "tags": {"experiment": "exp1", "ladder_scale": s}})
+        path = bundle_path(out / "cases", sc)
+        try:
+            if not path.exists():
+                build_case(sc, out / "cases", progress=False)
+            rungs.append((s, path))
+        except Exception as exc:  # the FEM is no longer valid here: the ladder ends
+            invalid.append((s, f"{type(exc).__name__}: {exc}"))
+            break
+    return rungs, invalid
+
+
+def first_failure(rows: list[dict]) -> dict | None:
+    for r in sorted(rows, key=lambda r: r["magnitude"]):
+        if r["failure"]:
+            return {"magnitude": r["magnitude"], "reason": r["failure"]}
+    return None
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    for ax, kind, xlabel in ((axes[0], "load", "load scale (× exp1)"), (axes[1], "noise", "added noise σ (HU)")):
+        for i, m in enumerate(METHODS):
+            rows = sorted(results[kind].get(m, []), key=lambda r: r["magnitude"])
+            xs = [r["magnitude"] for r in rows if r.get("rel") is not None]
+            ys = [r["rel"] for r in rows if r.get("rel") is not None]
+            line, = ax.plot(xs, ys, "o-", label=m, color=plt.cm.tab10.colors[i])
+            for r in rows:
+                if r["failure"]:
+                    ax.scatter([r["magnitude"]], [r["rel"] if r.get("rel") is not None else FAIL_REL * 2],
+                               marker="x", s=90, color=line.get_color(), zorder=5)
+        ax.axhline(FAIL_REL, color="r", ls="--", lw=1, label=f"failure: ε_abs > {FAIL_REL:.0%} of mean |u|")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("prostate ε_abs / mean |u| (x: failed)")
+        ax.set_yscale("log")
+        if kind == "load":
+            ax.set_xscale("log", base=2)
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"stability (failure also: folding > {100 * FAIL_FOLD:.0f}%, non-finite, raised, timed out)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _row(rec: dict, magnitude: float) -> dict:
+    p = (rec.get("scores") or {}).get("prostate")
+    return {"magnitude": magnitude, "status": rec["status"], "failure": failure(rec), "runtime_s": rec.get("runtime_s"),
+            "eps_abs": p["eps_abs_mean"] if p else None, "truth_disp": p["truth_disp_mean"] if p else None,
+            "rel": p["eps_abs_mean"] / p["truth_disp_mean"] if p and p["truth_disp_mean"] else None,
+            "fold": ((rec.get("scores") or {}).get("domain") or {}).get("fold_fraction")}
+
+
+def main(argv=None) -> int:
+    from ..ci_reference import CI_METHODS
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--suite", default="pelvis-quick")
+    ap.add_argument("--data-dir", default=os.environ.get("PHYSREG_DATA_DIR", "./data"))
+    ap.add_argument("--beyond", type=float, nargs="*", default=[6.0, 8.0], help="load scales beyond ×4 to build")
+    ap.add_argument("--noise", type=float, nargs="*", default=[0.0, 10.0, 25.0, 50.0, 100.0, 200.0],
+                    help="noise σ (HU) added to the deformed image of exp1")
+    ap.add_argument("--methods", nargs="*", default=list(METHODS))
+    ap.add_argument("--timeout", type=float, default=600.0)
+    ap.add_argument("--out", default="results")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    rungs, invalid = ladder_cases(args.suite, args.data_dir, out, args.beyond)
+    exp1 = dict(rungs)[1.0]
+    results = {"load": {}, "noise": {}}
+    for m in args.methods:
+        params = CI_METHODS.get(m, {})
+        for s, bundle in rungs:
+            rec = trial(bundle, m, params, timeout_s=args.timeout)
+            results["load"].setdefault(m, []).append(_row(rec, s) | {"case": rec["case"], "reason": rec.get("reason")})
+            print(f"load x{s:g} {m}: {results['load'][m][-1]}", flush=True)
+        for sd in args.noise:
+            rec = trial(exp1, m, params, timeout_s=args.timeout, noise_sd=sd, seed=int(sd))
+            results["noise"].setdefault(m, []).append(_row(rec, sd) | {"reason": rec.get("reason")})
+            print(f"noise {sd:g} {m}: {results['noise'][m][-1]}", flush=True)
+    summary = {kind: {m: first_failure(rows) for m, rows in results[kind].items()} for kind in results}
+    write_json(out / "stability.json", {"suite": args.suite, "failure_definition": {
+        "prostate_rel": FAIL_REL, "fold_fraction": FAIL_FOLD, "non_finite": True, "raised_or_timeout": True},
+        "fem_invalid_beyond": invalid, "results": results, "first_failure": summary})
+    plot(results, out / "stability.png")
+    lines = ["| method | load: fails at | noise: fails at |", "|---|---|---|"]
+    for m in args.methods:
+        cell = [("none up to ×%g" % max(s for s, _ in rungs) if kind == "load" else "none up to σ=%g" % max(args.noise))
+                if summary[kind].get(m) is None else f"{summary[kind][m]['magnitude']:g} ({summary[kind][m]['reason']})"
+                for kind in ("load", "noise")]
+        lines.append(f"| {m} | {cell[0]} | {cell[1]} |")
+    if invalid:
+        lines.append(f"\nFEM not valid beyond: {invalid}")
+    (out / "stability.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
