@@ -38,7 +38,7 @@ REGIONS = ("prostate", "domain")
 # The gate's methods and parameters (non-default settings are stated on the board with each method).
 CI_METHODS: dict[str, dict] = {
     "identity": {},
-    "demons": {"iterations": 60, "levels": 3, "sigma": 1.5},
+    "demons": {"iterations": 60, "levels": 3, "sigma": 1.5, "image_sigma": 1.0},
     "level-set": {"iterations": 60, "levels": 3, "sigma": 1.5},
     "viscous-fluid": {"iterations": 60, "levels": 3},
     "fluid-like-demons": {"iterations": 60, "levels": 3, "update_sigma": 3.0},

@@ -9,11 +9,14 @@ import numpy as np
 import SimpleITK as sitk
 
 
-def normalized_pair(fixed: sitk.Image, moving: sitk.Image) -> tuple[sitk.Image, sitk.Image]:
-    """Both images as float32, shifted and scaled by the fixed image's mean and std (one map for both,
-    so that intensity differences keep their meaning)."""
+def normalized_pair(fixed: sitk.Image, moving: sitk.Image, sigma_vox: float = 0.0) -> tuple[sitk.Image, sitk.Image]:
+    """Both images as float32, optionally Gaussian-smoothed (σ in voxels), then shifted and scaled by the
+    fixed image's mean and std (one map for both, so that intensity differences keep their meaning)."""
     f = sitk.Cast(fixed, sitk.sitkFloat32)
     m = sitk.Cast(moving, sitk.sitkFloat32)
+    if sigma_vox > 0:
+        f = sitk.SmoothingRecursiveGaussian(f, [sigma_vox * s for s in f.GetSpacing()])
+        m = sitk.SmoothingRecursiveGaussian(m, [sigma_vox * s for s in m.GetSpacing()])
     a = sitk.GetArrayViewFromImage(f)
     mu, sd = float(a.mean()), float(a.std()) or 1.0
     return (f - mu) / sd, (m - mu) / sd

@@ -24,6 +24,8 @@ class DemonsParams(Params):
     levels: int = Field(3, ge=1, le=5, description="pyramid levels (shrink factors 2^(levels-1) .. 1)")
     sigma: float = Field(1.5, ge=0.0, le=20.0, description="Gaussian σ (voxels) smoothing the displacement field")
     update_sigma: float = Field(0.0, ge=0.0, le=20.0, description="Gaussian σ (voxels) smoothing each update; 0 = off")
+    image_sigma: float = Field(1.0, ge=0.0, le=10.0, description="Gaussian σ (voxels) pre-smoothing both images; "
+                               "0 = off (demons fits image noise otherwise)")
     max_step_mm: float = Field(2.0, gt=0.0, le=50.0,
                                description="largest update step (diffeomorphic variant only), mm")
 
@@ -33,6 +35,8 @@ class FluidLikeParams(Params):
     levels: int = Field(3, ge=1, le=5, description="pyramid levels")
     update_sigma: float = Field(3.0, gt=0.0, le=20.0, description="Gaussian σ (voxels) smoothing each update")
     sigma: float = Field(0.0, ge=0.0, le=20.0, description="extra σ (voxels) smoothing the field; 0 = off (fluid-like)")
+    image_sigma: float = Field(0.0, ge=0.0, le=10.0, description="Gaussian σ (voxels) pre-smoothing both images; "
+                               "0 = off")
 
 
 def _filter(kind: str, p) -> object:
@@ -51,7 +55,7 @@ def _filter(kind: str, p) -> object:
 
 
 def _run(kind: str, reference, deformed, p):
-    fixed, moving = normalized_pair(deformed, reference)
+    fixed, moving = normalized_pair(deformed, reference, p.image_sigma)
     filt = _filter(kind, p)
     metrics = []
 

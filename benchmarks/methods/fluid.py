@@ -33,6 +33,8 @@ class FluidParams(Params):
     lam: float = Field(1.0, ge=0.0, description="second viscosity λ (only λ/μ matters: dt is normalised)")
     max_step: float = Field(0.5, gt=0.0, le=2.0, description="largest displacement step per iteration, voxels")
     regrid_jacobian: float = Field(0.5, gt=0.0, lt=1.0, description="regrid when min det(I + Du) falls below this")
+    image_sigma: float = Field(0.0, ge=0.0, le=10.0, description="Gaussian σ (voxels) pre-smoothing both images; "
+                               "0 = off")
 
 
 def _grad(a: np.ndarray, spacing) -> np.ndarray:
@@ -119,7 +121,7 @@ class FluidState:
 @register("viscous-fluid", FluidParams, "viscous fluid (Christensen et al. 1996): Navier–Lamé inverse by "
           "DST/DCT, material-derivative update, regridding")
 def viscous_fluid(reference, deformed, p: FluidParams):
-    fixed, moving = normalized_pair(deformed, reference)
+    fixed, moving = normalized_pair(deformed, reference, p.image_sigma)
     info = {"regrids": [], "mse_first_last": []}
 
     def step(f_l: sitk.Image, m_l: sitk.Image, init: sitk.Image) -> sitk.Image:

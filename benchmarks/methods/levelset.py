@@ -18,11 +18,13 @@ class LevelSetParams(Params):
     sigma: float = Field(1.5, ge=0.0, le=20.0, description="σ (voxels) smoothing the field; 0 = ITK default (off)")
     gradient_sigma: float = Field(1.0, gt=0.0, le=20.0, description="σ (voxels) of the image-gradient smoothing")
     alpha: float = Field(0.1, gt=0.0, description="ITK Alpha: regularises the step where the gradient is small")
+    image_sigma: float = Field(0.0, ge=0.0, le=10.0, description="Gaussian σ (voxels) pre-smoothing both images; "
+                               "0 = off")
 
 
 @register("level-set", LevelSetParams, "level-set motion (SimpleITK LevelSetMotionRegistrationFilter)")
 def level_set(reference, deformed, p: LevelSetParams):
-    fixed, moving = normalized_pair(deformed, reference)
+    fixed, moving = normalized_pair(deformed, reference, p.image_sigma)
     filt = sitk.LevelSetMotionRegistrationFilter()
     filt.SetNumberOfIterations(p.iterations)
     filt.SetGradientSmoothingStandardDeviations(p.gradient_sigma)
