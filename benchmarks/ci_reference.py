@@ -52,7 +52,7 @@ def free_port() -> int:
 
 
 def _physreg(env: dict, *args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, **kw)
 
 
@@ -81,7 +81,7 @@ class Service:
         self.env = {**os.environ, "PHYSREG_DATA_DIR": str(data_dir),
                     "PHYSREG_DATABASE_URL": f"sqlite:///{data_dir}/physreg.db", "PHYSREG_BROKER_URL": ""}
         self.log = open(data_dir / "serve.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-demo", "--port",
+        self.proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--no-demo", "--port",
                                       str(self.port)], cwd=REPO, env=self.env, stdout=self.log, stderr=subprocess.STDOUT)
 
     def wait_ready(self, timeout_s: float = 180.0) -> None:

@@ -24,8 +24,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 def register(sub) -> None:
     """Add ``submit`` and ``run-reference`` to the ``physreg`` sub-parsers."""
-    s = sub.add_parser("submit", help="upload a recovered field over HTTP",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    s = sub.add_parser("submit", help="upload a recovered field over HTTP")
     _common(s)
     s.add_argument("--case", required=True)
     s.add_argument("--method", required=True)
@@ -37,8 +36,7 @@ def register(sub) -> None:
     s.add_argument("--wait", action="store_true", help="poll until scored or failed, then print scores and warnings")
     s.set_defaults(func=submit_command)
 
-    r = sub.add_parser("run-reference", help="run a reference registration method on a suite's cases and submit",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r = sub.add_parser("run-reference", help="run a reference registration method on a suite's cases and submit")
     r.add_argument("method", help="identity, demons, diffeomorphic-demons, symmetric-demons, fluid-like-demons, "
                    "level-set, viscous-fluid, ants-syn, elastix-bspline")
     _common(r)

@@ -153,7 +153,8 @@ class Client:
         with self._http() as http, open(path, "rb") as fh, \
                 _bar(path.stat().st_size, f"upload {case_id}", self.progress) as bar:
             r = http.post(f"/api/v1/cases/{case_id}/submissions", data=data,
-                          files={"field": (path.name, _ProgressReader(fh, bar), "application/octet-stream")})
+                          files={"field": (path.name, _ProgressReader(fh, bar) if self.progress else fh,
+                                           "application/octet-stream")})
         return self._check(r)
 
     def submission(self, submission_id: int) -> dict:
@@ -199,8 +200,3 @@ def format_scores(body: dict, regions=("prostate", "domain")) -> list[str]:
     lines += [f"  warning: {w}" for w in warning_lines(body)]
     return lines
 
-
-def client_command(args) -> int:
-    """Compatibility entry for service/cli.py until the plug-in loader lands."""
-    from .cli import run_reference_command, submit_command
-    return submit_command(args) if args.command == "submit" else run_reference_command(args)

@@ -26,9 +26,7 @@ def _free_port() -> int:
 
 
 def _cli(env, *args, check=True):
-    """``physreg`` itself for admin; the benchmarks plug-in for the participant commands."""
-    module = "benchmarks.cli" if args[0] in ("submit", "run-reference") else "service.cli"
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=300, check=check)
 
 
@@ -56,7 +54,7 @@ def server(tmp_path_factory):
     port = _free_port()
     env = {**os.environ, "PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{data}/physreg.db",
            "PHYSREG_BROKER_URL": "", "PHYSREG_EMBEDDED_MODE": "thread"}
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--no-demo", "--port", str(port)],
+    proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--no-demo", "--port", str(port)],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     url = f"http://127.0.0.1:{port}"
     try:
@@ -85,7 +83,8 @@ def test_submit_exact_inverse_scores_the_recorded_floor(server, tmp_path):
     field = tmp_path / "inverse.npy"
     np.save(field, inverse)
     r = _cli(server["env"], "submit", "--url", server["url"], "--token", server["token"], "--case", "client-1",
-             "--method", "exact", "--field", str(field), "--runtime-s", "2.5", "--wait", "--json")
+             "--method", "exact", "--field", str(field), "--runtime-s", "2.5", "--wait", "--json", check=False)
+    assert r.returncode == 0, r.stderr + r.stdout
     body = json.loads(r.stdout)
     assert body["status"] == "scored"
     assert body["scores"]["domain"]["eps_abs"]["max"] < 1e-4  # analytic affine case: exact to float32

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import math
+import unicodedata
 from dataclasses import dataclass
 
 from fastapi import APIRouter, Request
@@ -11,6 +12,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
 from ... import crud
+from ...backlog import check_backlog
 from ...config import Settings
 from ...db import writing
 from ...ingest import Declared, IngestError, validate_submission
@@ -51,9 +53,12 @@ class _Form:
 def _parse_form(fields: dict[str, str]) -> _Form:
     method = fields.get("method", "").strip()
     if not method:
-        raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME", 422)
+        raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME")
     if len(method) > 100:
-        raise IngestError("bad_method", "method names are at most 100 characters", "", 422)
+        raise IngestError("bad_method", "method names are at most 100 characters", "")
+    if any(unicodedata.category(c) in ("Cc", "Cf") for c in method):  # NUL, CR/LF, bidi overrides
+        raise IngestError("bad_method", "the method name contains control or formatting characters",
+                          "use letters, digits and . _ + -")
     declared = Declared(*((fields.get(k) or default).strip().lower()
                           for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
     runtime = None
@@ -64,13 +69,14 @@ def _parse_form(fields: dict[str, str]) -> _Form:
             runtime = math.nan
         if not math.isfinite(runtime) or runtime < 0:
             raise IngestError("bad_runtime", f"runtime_s={fields['runtime_s']!r} is not a non-negative number",
-                              "send the wall time in seconds, e.g. -F runtime_s=12.5", 422)
+                              "send the wall time in seconds, e.g. -F runtime_s=12.5")
     return _Form(method, declared, runtime)
 
 
 def _limit(factory, settings: Settings, case_id: str, team_id: int):
     with factory() as s:
         case = get_case_or_404(s, case_id)
+        check_backlog(s, settings)  # 429 before the body is read
         return case.id, settings.upload_limit_bytes(crud.largest_case_voxels(s))
 
 
@@ -105,6 +111,7 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         except IntegrityError:  # a concurrent first upload created the same method
             s.rollback()
             method = crud.get_method(s, team, form.method)
+        crud.reserve_hidden_slot(s, method, case, up.sha256)  # README "Hidden-suite policy"
         rel = commit_upload(up, settings.data_dir, case.id)
         sub = Submission(method_id=method.id, case_id=case.id, file_path=str(rel), filename=up.filename,
                          size_bytes=up.size, sha256=up.sha256, format=up.format, convention=form.declared.convention,
@@ -140,7 +147,7 @@ async def create_submission(case_id: CaseIdPath, request: Request, team: Current
     declared_len = request.headers.get("content-length")
     if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:
         raise IngestError("too_large", f"upload of {int(declared_len) / 2**20:.1f} MiB exceeds the limit of "
-                          f"{limit / 2**20:.1f} MiB", "send a float32 field on the case grid", 413)
+                          f"{limit / 2**20:.1f} MiB", "send a float32 field on the case grid")
     up = await receive_upload(request.headers.get("content-type", ""), request.stream(),
                               settings.uploads_dir / ".tmp", limit)
     try:
