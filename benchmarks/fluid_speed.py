@@ -32,7 +32,7 @@ def images(size_xyz, spacing=2.0, seed=0):
     moving /= moving.std()
     u = np.stack([ndimage.gaussian_filter(rng.normal(size=shape), 8.0) for _ in range(3)], -1)
     u *= 2.0 * spacing / np.abs(u).max()
-    fixed = _warp(moving, u, (spacing,) * 3)
+    fixed = _warp(moving, np.moveaxis(u, -1, 0), (spacing,) * 3)
     return fixed.astype(np.float32), moving.astype(np.float32)
 
 
@@ -51,8 +51,7 @@ def demons_time(fixed, moving, spacing, n):
 
 def fluid_time(fixed, moving, spacing, n):
     t = time.perf_counter()
-    st = FluidState(fixed.astype(np.float64), moving.astype(np.float64), np.zeros(fixed.shape + (3,)),
-                    (spacing,) * 3, FluidParams())
+    st = FluidState(fixed, moving, np.zeros(fixed.shape + (3,), np.float32), (spacing,) * 3, FluidParams())
     for _ in range(n):
         st.step()
     return time.perf_counter() - t

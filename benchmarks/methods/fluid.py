@@ -11,7 +11,8 @@ moving (reference) image M and W = M∘φ the warped moving image:
 4. regridding   when min det(I + Du) < ``regrid_jacobian``: the map so far is kept, the moving
    image is resampled through it (from the original, not from the last resample) and u restarts at 0.
 
-Vectors are handled in the grid's index frame (mm along index axes) and rotated back at the end.
+Vectors are handled in the grid's index frame (mm along index axes), float32 and component-first
+(3, Z, Y, X) for speed, and rotated back to the physical frame at the end.
 A pyramid (coarse to fine) runs this per level.
 """
 from __future__ import annotations
@@ -23,7 +24,7 @@ from scipy import ndimage
 
 from . import Params, register
 from .common import field_array, field_image, normalized_pair, pyramid
-from .navier import solve
+from .navier import solve_cf
 
 
 class FluidParams(Params):
@@ -37,45 +38,45 @@ class FluidParams(Params):
                                "0 = off")
 
 
-def _grad(a: np.ndarray, spacing) -> np.ndarray:
-    """∂a/∂(x, y, z) of a (Z, Y, X) array, index frame, mm⁻¹: (Z, Y, X, 3)."""
+def _grad(a: np.ndarray, spacing) -> list[np.ndarray]:
+    """[∂a/∂x, ∂a/∂y, ∂a/∂z] of a (Z, Y, X) array, index frame, mm⁻¹ (central differences)."""
     gz, gy, gx = np.gradient(a, spacing[2], spacing[1], spacing[0])
-    return np.stack([gx, gy, gz], axis=-1)
-
-
-def _jac(u: np.ndarray, spacing) -> np.ndarray:
-    """D[..., c, a] = ∂u_c/∂x_a of a (Z, Y, X, 3) field, index frame."""
-    return np.stack([_grad(u[..., c], spacing) for c in range(3)], axis=-2)
+    return [gx, gy, gz]
 
 
 def _warp(img: np.ndarray, u: np.ndarray, spacing) -> np.ndarray:
-    """img(y + u(y)), u in index-frame mm; trilinear, border values beyond the grid."""
+    """img(y + u(y)) with u component-first (3, Z, Y, X), index-frame mm; trilinear, border values beyond."""
     nz, ny, nx = img.shape
-    zz, yy, xx = np.meshgrid(np.arange(nz), np.arange(ny), np.arange(nx), indexing="ij", sparse=True)
-    coords = [zz + u[..., 2] / spacing[2], yy + u[..., 1] / spacing[1], xx + u[..., 0] / spacing[0]]
+    dt = img.dtype
+    coords = [np.arange(nz, dtype=dt)[:, None, None] + u[2] / dt.type(spacing[2]),
+              np.arange(ny, dtype=dt)[None, :, None] + u[1] / dt.type(spacing[1]),
+              np.arange(nx, dtype=dt)[None, None, :] + u[0] / dt.type(spacing[0])]
     return ndimage.map_coordinates(img, coords, order=1, mode="nearest", prefilter=False)
 
 
 def compose(base: np.ndarray, inc: np.ndarray, spacing) -> np.ndarray:
-    """(φ_base ∘ φ_inc) − id:  inc(y) + base(y + inc(y)), index frame."""
-    return inc + np.stack([_warp(base[..., c], inc, spacing) for c in range(3)], axis=-1)
+    """(φ_base ∘ φ_inc) − id:  inc(y) + base(y + inc(y)), component-first index frame."""
+    return inc + np.stack([_warp(base[c], inc, spacing) for c in range(3)])
 
 
-def det3(m: np.ndarray) -> np.ndarray:
-    """det of (..., 3, 3)."""
-    return (m[..., 0, 0] * (m[..., 1, 1] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 1])
-            - m[..., 0, 1] * (m[..., 1, 0] * m[..., 2, 2] - m[..., 1, 2] * m[..., 2, 0])
-            + m[..., 0, 2] * (m[..., 1, 0] * m[..., 2, 1] - m[..., 1, 1] * m[..., 2, 0]))
+def det_i_plus(D: list[list[np.ndarray]]) -> np.ndarray:
+    """det(I + D) of a 3×3 grid of arrays D[c][a]."""
+    a, b, c = D[0][0] + 1, D[0][1], D[0][2]
+    d, e, f = D[1][0], D[1][1] + 1, D[1][2]
+    g, h, i = D[2][0], D[2][1], D[2][2] + 1
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 class FluidState:
-    """One pyramid level of the fluid iteration (arrays in the index frame)."""
+    """One pyramid level of the fluid iteration: float32, component-first (3, Z, Y, X), index frame."""
 
     def __init__(self, fixed: np.ndarray, moving: np.ndarray, init: np.ndarray, spacing, p: FluidParams):
-        self.F, self.M, self.spacing, self.p = fixed, moving, tuple(spacing), p
-        self.base = init  # the map kept at the last regridding
+        """``init``: the starting map u (Z, Y, X, 3) in the index frame, mm."""
+        self.F, self.M = np.asarray(fixed, np.float32), np.asarray(moving, np.float32)
+        self.spacing, self.p = tuple(float(s) for s in spacing), p
+        self.base = np.ascontiguousarray(np.moveaxis(np.asarray(init, np.float32), -1, 0))  # kept at regridding
         self.Mcur = self._resampled()
-        self.u = np.zeros_like(init)
+        self.u = np.zeros_like(self.base)
         self.dt_cap = np.inf
         self.last_mse = np.inf
         self.regrids = 0
@@ -88,23 +89,27 @@ class FluidState:
         sp, p = self.spacing, self.p
         W = _warp(self.Mcur, self.u, sp)
         diff = W - self.F
-        mse = float(np.mean(diff * diff))
+        mse = float(np.mean(diff * diff, dtype=np.float64))
         if mse > self.last_mse:
             self.dt_cap *= 0.5
         self.last_mse = mse
-        force = -diff[..., None] * _grad(W, sp)
-        v = solve(force, sp, p.mu, p.lam)
-        D = _jac(self.u, sp)
-        if det3(D + np.eye(3)).min() < p.regrid_jacobian:
+        diff *= -1.0
+        force = np.stack([diff * g for g in _grad(W, sp)])
+        v = solve_cf(force, sp, p.mu, p.lam)
+        D = [_grad(self.u[c], sp) for c in range(3)]
+        if float(det_i_plus(D).min()) < p.regrid_jacobian:
             self.regrid()
-            D[...] = 0.0
-        delta = v + np.einsum("...ca,...a->...c", D, v)
-        peak = float(np.max(np.abs(delta / np.asarray(sp))))
+            D = None
+        delta = v
+        if D is not None:
+            for c in range(3):
+                delta[c] += D[c][0] * v[0] + D[c][1] * v[1] + D[c][2] * v[2]
+        peak = max(float(np.abs(delta[c]).max()) / sp[c] for c in range(3))
         if peak > 0:
             dt = min(p.max_step / peak, self.dt_cap)
             if not np.isfinite(self.dt_cap):
                 self.dt_cap = dt
-            self.u += dt * delta
+            self.u += np.float32(dt) * delta
         return mse
 
     def regrid(self) -> None:
@@ -115,7 +120,8 @@ class FluidState:
         self.regrids += 1
 
     def total(self) -> np.ndarray:
-        return compose(self.base, self.u, self.spacing)
+        """The whole map so far, (Z, Y, X, 3) float64, index frame."""
+        return np.moveaxis(compose(self.base, self.u, self.spacing), 0, -1).astype(np.float64)
 
 
 @register("viscous-fluid", FluidParams, "viscous fluid (Christensen et al. 1996): Navier–Lamé inverse by "
@@ -127,8 +133,7 @@ def viscous_fluid(reference, deformed, p: FluidParams):
     def step(f_l: sitk.Image, m_l: sitk.Image, init: sitk.Image) -> sitk.Image:
         D = np.asarray(f_l.GetDirection()).reshape(3, 3)
         u0 = field_array(init) @ D  # physical -> index frame (rows: u_idx = Dᵀ u)
-        st = FluidState(sitk.GetArrayFromImage(f_l).astype(np.float64), sitk.GetArrayFromImage(m_l).astype(np.float64),
-                        u0, f_l.GetSpacing(), p)
+        st = FluidState(sitk.GetArrayFromImage(f_l), sitk.GetArrayFromImage(m_l), u0, f_l.GetSpacing(), p)
         mse = [st.step() for _ in range(p.iterations)]
         info["regrids"].append(st.regrids)
         info["mse_first_last"].append([mse[0], mse[-1]])

@@ -74,9 +74,9 @@ def test_params_are_validated_not_ignored():
 
 def test_compose_is_the_map_composition():
     """(φ_base ∘ φ_inc)(y) − y for two translations is their sum, exactly (constant fields)."""
-    a = np.broadcast_to([1.0, -0.5, 0.25], (6, 7, 8, 3)).copy()
-    b = np.broadcast_to([0.5, 0.5, -1.0], (6, 7, 8, 3)).copy()
-    np.testing.assert_allclose(compose(a, b, (1.0, 1.0, 1.0)), a + b)
+    a = np.broadcast_to(np.array([1.0, -0.5, 0.25], np.float32)[:, None, None, None], (3, 6, 7, 8)).copy()
+    b = np.broadcast_to(np.array([0.5, 0.5, -1.0], np.float32)[:, None, None, None], (3, 6, 7, 8)).copy()
+    np.testing.assert_allclose(compose(a, b, (1.0, 1.0, 1.0)), a + b, rtol=1e-6)
 
 
 def test_fluid_regrids_when_the_jacobian_falls(pair):
