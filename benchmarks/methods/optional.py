@@ -80,7 +80,9 @@ def elastix_bspline(reference, deformed, p: ElastixParams):
     pm["MaximumNumberOfIterations"] = [str(p.iterations)]
     pm["Metric"] = [p.metric]
     pobj.AddParameterMap(pm)
-    _, tp = itk.elastix_registration_method(fixed, moving, parameter_object=pobj, log_to_console=False)
-    dfield = itk.transformix_deformation_field(moving, tp)
-    arr = np.asarray(itk.array_from_image(dfield), dtype=np.float64)
+    with tempfile.TemporaryDirectory(prefix="elastix-") as tmp:  # elastix/transformix write files: not in cwd
+        _, tp = itk.elastix_registration_method(fixed, moving, parameter_object=pobj, log_to_console=False,
+                                                output_directory=tmp)
+        dfield = itk.transformix_deformation_field(moving, tp, output_directory=tmp)
+        arr = np.asarray(itk.array_from_image(dfield), dtype=np.float64)
     return field_image(arr, deformed), {}
