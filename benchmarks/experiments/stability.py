@@ -46,11 +46,19 @@ def ladder_cases(suite: str, data_dir: str, out: Path, beyond: list[float]) -> t
     return rungs, invalid
 
 
-def first_failure(rows: list[dict]) -> dict | None:
-    for r in sorted(rows, key=lambda r: r["magnitude"]):
-        if r["failure"]:
-            return {"magnitude": r["magnitude"], "reason": r["failure"]}
-    return None
+def limits(rows: list[dict]) -> dict:
+    """``breaks_at``: the first failing magnitude above a passing one (the stability limit), with its
+    reason; ``failing``: every failing magnitude (low rungs can fail too: with sub-voxel motion the
+    relative criterion is strict); ``first_pass``: the smallest passing magnitude."""
+    rows = sorted(rows, key=lambda r: r["magnitude"])
+    passed = [r["magnitude"] for r in rows if not r["failure"]]
+    out = {"failing": [r["magnitude"] for r in rows if r["failure"]], "first_pass": passed[0] if passed else None,
+           "breaks_at": None, "reason": None}
+    for r in rows:
+        if r["failure"] and passed and r["magnitude"] > passed[0]:
+            out["breaks_at"], out["reason"] = r["magnitude"], r["failure"]
+            break
+    return out
 
 
 def plot(results: dict, path: Path) -> None:
@@ -90,6 +98,29 @@ def _row(rec: dict, magnitude: float) -> dict:
             "fold": ((rec.get("scores") or {}).get("domain") or {}).get("fold_fraction")}
 
 
+def finish(report: dict, out: Path) -> None:
+    """Limits per method, JSON, PNG and Markdown from the raw results."""
+    results = report["results"]
+    report["limits"] = {kind: {m: limits(rows) for m, rows in results[kind].items()} for kind in results}
+    write_json(out / "stability.json", report)
+    plot(results, out / "stability.png")
+    lines = ["| method | load: breaks at | load: failing rungs | noise σ (HU): breaks at | noise: failing rungs |",
+             "|---|---|---|---|---|"]
+    for m in results["load"]:
+        cells = []
+        for kind in ("load", "noise"):
+            lim = report["limits"][kind].get(m, {})
+            top = max(r["magnitude"] for r in results[kind][m])
+            cells.append(f"{lim['breaks_at']:g} ({lim['reason']})" if lim.get("breaks_at") is not None
+                         else f"not up to {top:g}")
+            cells.append(", ".join(f"{x:g}" for x in lim.get("failing", [])) or "none")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    if report.get("fem_invalid_beyond"):
+        lines.append(f"\nFEM build failed beyond the ladder: {report['fem_invalid_beyond']}")
+    (out / "stability.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
 def main(argv=None) -> int:
     from ..ci_reference import CI_METHODS
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -101,8 +132,13 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", nargs="*", default=list(METHODS))
     ap.add_argument("--timeout", type=float, default=600.0)
     ap.add_argument("--out", default="results")
+    ap.add_argument("--replot", default=None, help="only recompute limits, chart and table from this stability.json")
     args = ap.parse_args(argv)
     out = Path(args.out)
+    if args.replot:
+        import json
+        finish(json.loads(Path(args.replot).read_text()), out)
+        return 0
     rungs, invalid = ladder_cases(args.suite, args.data_dir, out, args.beyond)
     exp1 = dict(rungs)[1.0]
     results = {"load": {}, "noise": {}}
@@ -116,21 +152,10 @@ def main(argv=None) -> int:
             rec = trial(exp1, m, params, timeout_s=args.timeout, noise_sd=sd, seed=int(sd))
             results["noise"].setdefault(m, []).append(_row(rec, sd) | {"reason": rec.get("reason")})
             print(f"noise {sd:g} {m}: {results['noise'][m][-1]}", flush=True)
-    summary = {kind: {m: first_failure(rows) for m, rows in results[kind].items()} for kind in results}
-    write_json(out / "stability.json", {"suite": args.suite, "failure_definition": {
+    report = {"suite": args.suite, "failure_definition": {
         "prostate_rel": FAIL_REL, "fold_fraction": FAIL_FOLD, "non_finite": True, "raised_or_timeout": True},
-        "fem_invalid_beyond": invalid, "results": results, "first_failure": summary})
-    plot(results, out / "stability.png")
-    lines = ["| method | load: fails at | noise: fails at |", "|---|---|---|"]
-    for m in args.methods:
-        cell = [("none up to ×%g" % max(s for s, _ in rungs) if kind == "load" else "none up to σ=%g" % max(args.noise))
-                if summary[kind].get(m) is None else f"{summary[kind][m]['magnitude']:g} ({summary[kind][m]['reason']})"
-                for kind in ("load", "noise")]
-        lines.append(f"| {m} | {cell[0]} | {cell[1]} |")
-    if invalid:
-        lines.append(f"\nFEM not valid beyond: {invalid}")
-    (out / "stability.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+        "fem_invalid_beyond": invalid, "results": results, "ladder": [s for s, _ in rungs]}
+    finish(report, out)
     return 0
 
 

@@ -56,3 +56,12 @@ def test_the_papers_own_numbers_reproduce_its_findings():
     assert got["exp1, domain: Demons has the lowest ε_abs"] and got["exp1, prostate: Demons has the lowest ε_abs"]
     assert got["exp1, domain: level-set has the highest ε_abs"]
     assert got["prostate: exp2 errors smaller than exp1 (every method)"]
+
+
+def test_stability_limit_is_the_first_failure_above_a_pass():
+    from benchmarks.experiments.stability import limits
+    rows = [{"magnitude": m, "failure": f} for m, f in ((4.0, "folding"), (0.5, "rel"), (1.0, None), (2.0, None),
+                                                         (8.0, "raised"))]
+    lim = limits(rows)
+    assert lim == {"failing": [0.5, 4.0, 8.0], "first_pass": 1.0, "breaks_at": 4.0, "reason": "folding"}
+    assert limits([{"magnitude": 1.0, "failure": "x"}])["breaks_at"] is None
