@@ -241,7 +241,11 @@ def main(argv=None) -> int:
     if baseline is None and not args.update_baseline:
         fails.append(f"no baseline {BASELINE}; create it with --update-baseline")
     total = time.perf_counter() - t0
-    report = {"suite": SUITE, "cases": how, "build_s": t_build, "total_s": total, "methods": summary,
+    dev = max((abs(v["eps_abs"] - v["truth_disp"]) / v["truth_disp"] for c in summary["identity"]["cases"].values()
+               for v in c.values() if v["truth_disp"]), default=float("nan"))
+    print(f"identity: largest |eps_abs - mean |u|| / mean |u| over cases and regions = {dev:.2e} "
+          f"(limit {IDENTITY_TOL:.0%})")
+    report = {"identity_max_rel_deviation": dev, "suite": SUITE, "cases": how, "build_s": t_build, "total_s": total, "methods": summary,
               "tolerance": {"abs_mm": ABS_TOL_MM, "rel": REL_TOL, "identity_rel": IDENTITY_TOL}, "failures": fails}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=1, sort_keys=True))
