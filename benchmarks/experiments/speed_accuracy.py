@@ -116,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--data-dir", default=os.environ.get("PHYSREG_DATA_DIR", "./data"))
     ap.add_argument("--quick", action="store_true", help="a smaller grid")
     ap.add_argument("--url", default=None, help="service URL: add its leaderboard's declared runtimes")
+    ap.add_argument("--ci-report", default=None, help="or: the leaderboard rows of a ci_reference JSON report "
+                    "(mean declared runtime and suite-mean ε_abs per method, as the CI's board showed them)")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default="results")
     args = ap.parse_args(argv)
@@ -131,6 +133,11 @@ def main(argv=None) -> int:
                   + (f" {rec['runtime_s']:.2f} s prostate {sc['prostate']['eps_abs_mean']:.3f} domain "
                      f"{sc['domain']['eps_abs_mean']:.3f}" if sc else ""), flush=True)
     board = leaderboard_points(args.url, args.suite) if args.url else []
+    if args.ci_report:
+        import json
+        rep = json.loads(Path(args.ci_report).read_text())["methods"]
+        board += [{"method": f"board: {m}", "runtime_s": r["mean_runtime_s"], **r["mean"]} for m, r in rep.items()
+                  if r.get("mean_runtime_s")]
     out = Path(args.out)
     fronts = {}
     for region in ("prostate", "domain"):
