@@ -112,7 +112,7 @@ def finish(report: dict, out: Path) -> None:
             lim = report["limits"][kind].get(m, {})
             top = max(r["magnitude"] for r in results[kind][m])
             cells.append(f"{lim['breaks_at']:g} ({lim['reason']})" if lim.get("breaks_at") is not None
-                         else f"not up to {top:g}")
+                         else "fails at every rung" if lim.get("first_pass") is None else f"not up to {top:g}")
             cells.append(", ".join(f"{x:g}" for x in lim.get("failing", [])) or "none")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
     if report.get("fem_invalid_beyond"):
