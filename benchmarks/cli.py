@@ -10,7 +10,6 @@ import json
 import logging
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 
@@ -87,14 +86,6 @@ def submit_command(args) -> int:
     else:
         print(f"submission {body['id']}: {body['status']}" + (" (duplicate)" if body.get("duplicate") else ""))
     return 1 if body.get("status") == "failed" else 0
-
-
-def method_name(method: str, params: dict, defaults: dict) -> str:
-    """``METHOD`` for the default parameters, else ``METHOD-<8 hex of the parameters>``."""
-    import hashlib
-    if params == defaults:
-        return method
-    return f"{method}-{hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 def run_reference_command(args) -> int:

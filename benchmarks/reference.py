@@ -6,6 +6,8 @@ parameters so the board shows them, and each submission is polled until scored.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import tempfile
 from pathlib import Path
 
@@ -14,6 +16,13 @@ from .client import Client, format_scores
 
 class ReferenceRunError(RuntimeError):
     pass
+
+
+def method_name(method: str, params: dict, defaults: dict) -> str:
+    """``METHOD`` for the default parameters, else ``METHOD-<8 hex of the parameters>``."""
+    if params == defaults:
+        return method
+    return f"{method}-{hashlib.sha1(json.dumps(params, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 def run_reference(client: Client, method: str, params: dict | None = None, suite: str | None = None,
@@ -27,7 +36,6 @@ def run_reference(client: Client, method: str, params: dict | None = None, suite
     import SimpleITK as sitk
 
     from . import methods
-    from .cli import method_name
     try:
         spec = methods.get(method)
         p = methods.parse_params(method, params or {})
