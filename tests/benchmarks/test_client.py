@@ -151,3 +151,17 @@ def test_run_reference_refuses_bad_params_and_unknown_methods(server, tmp_path):
     assert r.returncode == 1 and "iteration" in r.stderr
     r = _run_reference(server, tmp_path, "no-such-method", check=False)
     assert r.returncode == 1 and "viscous-fluid" in r.stderr
+
+
+def test_scores_and_warnings_print_in_plain_words():
+    from benchmarks.client import format_scores
+    body = {"id": 7, "case_id": "c", "method": "m", "status": "scored", "error": None,
+            "warnings": [{"code": "sign", "message": "the negated field scores 3x better; did you swap fixed and moving?"}],
+            "scores": {"domain": {"eps_abs": {"mean": 0.5, "p95": 1.0}, "eps_rel": {"mean": 0.2},
+                                  "fold_fraction": {"mean": 0.001}},
+                       "prostate": {"eps_abs": {"mean": 0.25, "p95": 0.5}}}}
+    lines = format_scores(body)
+    assert lines[0] == "submission 7 c m: scored"
+    assert lines[1].split()[0] == "prostate" and "0.250 mm" in lines[1]  # prostate first
+    assert "folding 0.10%" in lines[2]
+    assert lines[-1] == "  warning: the negated field scores 3x better; did you swap fixed and moving?"
