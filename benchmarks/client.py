@@ -1,6 +1,6 @@
 """Participant client over the public HTTP API (``physreg submit`` / ``physreg run-reference``).
 
-    physreg submit --case pelvis-quick-s0-exp1 --method my-demons --field disp.nii.gz --wait
+    physreg submit --case pelvis-quick-c00-exp1 --method my-demons --field disp.nii.gz --wait
     physreg run-reference demons --suite pelvis-quick --params '{"iterations": 80}'
 
 The only way benchmarks/ talks to the service. Case images are downloaded once into a cache

@@ -1,7 +1,7 @@
 """Cases read straight from bundles, for the experiments (which may score locally; the CI job
 and the participant client go over HTTP only).
 
-    case = LocalCase.open("data/cases/pelvis-quick/pelvis-quick-s0-exp1.h5")
+    case = LocalCase.open("data/cases/pelvis-quick/pelvis-quick-c00-exp1.h5")
     res = methods.run("demons", case.reference, case.deformed)
     scores = case.score(res.field)   # solver.scoring.score_field, inverse convention
 """

@@ -34,7 +34,7 @@ def create_team(session: Session, name: str) -> tuple[Team, str]:
     """
     names.check_team_name(name)
     if session.scalar(select(Team.id).where(Team.name == name)) is not None:
-        raise IngestError("team_exists", f"team {name!r} exists", "pick another name", 409)
+        raise IngestError("team_exists", f"team {name!r} exists", "pick another name")
     key_id, secret = secrets.token_hex(8), secrets.token_urlsafe(32)
     team = Team(name=name, key_id=key_id, token_hash=hash_secret(secret))
     session.add(team)
@@ -90,8 +90,7 @@ def set_release(session: Session, suite: Suite, released: bool) -> Suite:
     The caller commits. Every process's cached responses about the suite are refused from then on,
     whatever their age, because each serve compares the generation stored with them to this one.
     """
-    suite.released = released
-    suite.generation = (suite.generation or 0) + 1
+    suite.released = released  # models._visibility_changed bumps suite.generation if this changes it
     session.flush()
     return suite
 
@@ -147,9 +146,8 @@ def register_bundle(session: Session, path: str | Path) -> Case:
         case.path = str(path)
         for k, v in meta.items():
             setattr(case, k, v)
-    if meta["visibility"] == "hidden" and suite.visibility != "hidden":
-        suite.visibility = "hidden"
-        suite.generation = (suite.generation or 0) + 1  # cached public views of it are now wrong
+    if meta["visibility"] == "hidden":
+        suite.visibility = "hidden"  # a change bumps suite.generation: cached public views of it are wrong now
     session.flush()
     return case
 
@@ -175,11 +173,13 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
     method to one case cannot both pass. A failed submission (refused field) does not use the slot.
     Raises IngestError 409 ``hidden_resubmission``. README "Hidden-suite policy" says why.
     """
+    # The write comes first, before any read: on SQLite a deferred transaction that reads and then
+    # writes fails at once if another connection wrote in between (SQLITE_BUSY_SNAPSHOT).
+    session.execute(update(Method).where(Method.id == method.id).values(name=Method.name)
+                    .execution_options(synchronize_session=False))
     suite = session.get(Suite, case.suite_id)
     if suite.per_case_scores_visible:
         return
-    session.execute(update(Method).where(Method.id == method.id).values(name=Method.name)
-                    .execution_options(synchronize_session=False))
     taken = session.scalar(select(Submission.sha256).where(
         Submission.method_id == method.id, Submission.case_id == case.id, Submission.status != "failed").limit(1))
     if taken is not None and taken != sha256:
@@ -187,7 +187,7 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
                           f"method {method.name!r} already has a submission for hidden case {case.case_id}",
                           "a hidden suite scores one submission per method and case: upload a new version "
                           "under a new method name (it starts over on every case and counts against the "
-                          "daily limits)", 409)
+                          "daily limits)")
 
 
 def submissions_today(session: Session, method_id: int, suite_id: int, now: datetime | None = None) -> int:

@@ -9,17 +9,11 @@ Coordinates are LPS mm: +x patient left, +y posterior, +z superior.
 
 Material defaults
 -----------------
-- prostate E = 40 kPa, nu = 0.4 and pelvic soft tissue / fat E = 1 kPa, nu = 0.35:
-  Lee, Lin & Foskey (MICCAI 2008), section 3 (prostate from Zhang et al., tissue tuned
-  in their verification).
-- bladder and rectal wall E = 10 kPa, nu = 0.4: an engineering default of this project,
-  not a measured value. It sits between the tissue and the prostate, at the order of
-  soft-tissue indentation moduli. Uniaxial tensile tests of bladder wall report much
-  higher, strain-dependent moduli (0.2-0.5 MPa), which a linear model at small strain
-  does not represent. Under the surface-driven load the walls carry Dirichlet data, so
-  their modulus barely matters there; under bladder pressure it sets the amplitude.
-- bone: rigid, fixed (zero-displacement boundary, not meshed). Lumens (urine, rectal gas
-  and contents): hollow, not meshed; the truth field inside them is a smooth fill.
+One table, ``solver.labels.TISSUES``, gives every label its role, E, nu, CT number and
+texture, with sources: prostate 40 kPa / 0.4 and pelvic tissue 1 kPa / 0.35 from Lee, Lin &
+Foskey (MICCAI 2008); fat compartments and (by default) muscles take the paper's tissue value;
+walls and the rectoprostatic fascia 10 kPa / 0.4 (engineering defaults); bone rigid; lumens
+hollow. ``default_materials``, ``default_hu`` and ``default_texture_gain`` read it.
 
 Load sign conventions
 ---------------------
@@ -55,7 +49,7 @@ from .grid import Grid
 
 log = logging.getLogger(__name__)
 
-SCENE_VERSION = 2  # 2: smooth parametric surface load, taller default ROI
+SCENE_VERSION = 3  # 2: smooth parametric surface load, taller default ROI; 3: anatomy v2 (tissue table, fillings, match load, ramp noise)
 
 Vec3 = tuple[float, float, float]
 
@@ -129,10 +123,26 @@ class ShapeParams(_Model):
     variation: float = Field(0.12, ge=0.0, le=0.4)     # relative per-seed jitter of sizes / positions
 
 
+class Filling(_Model):
+    """Bladder and rectum filling on one day (solver/anatomy/organs.py); the rest of the patient is fixed.
+
+    ``rectum_distension_mm`` grows the rectal radius over a smooth bump centred
+    ``rectum_distension_center_mm`` above the prostate centre (the posterior wall stays on the
+    mesorectal fat, so the anterior wall moves anteriorly by twice the radius change).
+    """
+    bladder_volume_ml: float = Field(150.0, ge=20.0, le=700.0)
+    rectum_distension_mm: float = Field(0.0, ge=-5.0, le=15.0)
+    rectum_distension_center_mm: float = Field(5.0, ge=-40.0, le=80.0)
+    rectum_distension_length_mm: float = Field(60.0, gt=10.0, le=200.0)
+    rectum_gas: float = Field(0.2, ge=0.0, le=1.0)     # mean fraction of the lumen holding gas
+    content_seed: int = Field(0, ge=0)                 # pattern of gas and stool along the rectum
+
+
 class SyntheticAnatomy(_Model):
     kind: Literal["synthetic"] = "synthetic"
     seed: int = Field(0, ge=0)
     shape: ShapeParams = ShapeParams()
+    filling: Filling = Filling()
 
 
 class ImportedAnatomy(_Model):
@@ -144,12 +154,10 @@ class ImportedAnatomy(_Model):
     """
     kind: Literal["imported"] = "imported"
     labels_path: str
-    image_path: str
+    image_path: str | None = None   # None: a CT-like image is synthesised on the labels (scene.image)
     label_names: dict[int, str]
     roles: dict[str, list[str]] = Field(default_factory=lambda: {
-        "prostate": ["prostate"], "bladder": ["bladder"], "bladder_lumen": ["bladder_lumen"],
-        "rectum": ["rectum"], "rectum_lumen": ["rectum_lumen"], "bone": ["bone"], "fat": ["fat"],
-        "soft_tissue": ["soft_tissue"]})
+        name: [name] for name in L.PELVIS_LABELS.values() if name != "outside"})
     background_role: Literal["soft_tissue", "outside"] = "soft_tissue"
 
     @model_validator(mode="after")
@@ -180,20 +188,22 @@ class Material(_Model):
 
 
 def default_materials() -> dict[int, Material]:
-    return {
-        L.OUTSIDE: Material(name="outside", E_kPa=1.0, nu=0.35, role="outside"),
-        L.SOFT_TISSUE: Material(name="soft_tissue", E_kPa=1.0, nu=0.35),
-        L.FAT: Material(name="fat", E_kPa=1.0, nu=0.35),
-        L.PROSTATE: Material(name="prostate", E_kPa=40.0, nu=0.4),
-        L.BLADDER: Material(name="bladder", E_kPa=10.0, nu=0.4),
-        L.BLADDER_LUMEN: Material(name="bladder_lumen", E_kPa=1.0, nu=0.35, role="lumen"),
-        L.RECTUM: Material(name="rectum", E_kPa=10.0, nu=0.4),
-        L.RECTUM_LUMEN: Material(name="rectum_lumen", E_kPa=1.0, nu=0.35, role="lumen"),
-        L.BONE: Material(name="bone", E_kPa=1.0e7, nu=0.3, role="rigid"),
-    }
+    """Per-label materials from the tissue table ``solver.labels.TISSUES`` (sources there)."""
+    return {lid: Material(name=t.name, E_kPa=t.E_kPa, nu=t.nu, role=t.role) for lid, t in L.TISSUES.items()}
 
 
 # -------------------------------------------------------------------------- loads
+class RectalSegment(_Model):
+    """A stretch of the rectum whose diameter changes (gas or stool arriving, > 0, or leaving, < 0).
+
+    Full change over ``length_mm`` centred ``center_mm`` above the prostate's mid-height (z),
+    fading to 0 over ``SurfaceLoad.rectum_taper_mm`` on either side.
+    """
+    center_mm: float = 0.0
+    length_mm: float = Field(35.0, ge=0.0)
+    distension_mm: float = 3.5
+
+
 class SurfaceLoad(_Model):
     """Experiment 1: Dirichlet displacement on the bladder and rectum surfaces.
 
@@ -211,17 +221,44 @@ class SurfaceLoad(_Model):
     bladder_base_descent_mm: float = 2.5               # the filling bladder's base descends onto the prostate
     bladder_neck_free_mm: float = Field(0.0, ge=0.0)  # bladder nodes this close to the prostate stay free
     rectum_taper_mm: float = Field(35.0, gt=0.0)      # distension fades over this length along z
+    # > 0: the bladder grows more to the patient's left (+x) than to the right, by factors 1 +- a
+    bladder_lateral_asymmetry: float = Field(0.0, ge=-0.9, le=0.9)
+    # the growth axis tilted from +z about x (toward posterior for > 0) then about y, degrees
+    bladder_tilt_deg: tuple[float, float] = (0.0, 0.0)
+    bladder_shift_mm: Vec3 = (0.0, 0.0, 0.0)   # translation of the whole bladder (decays outside as the rest)
+    # empty: one distension of rectum_distension_mm over the prostate's height; else these
+    # segments (their own amplitudes, rectum_distension_mm unused) along the rectum
+    rectum_segments: list[RectalSegment] = Field(default_factory=list)
     scale: float = Field(1.0, ge=0.0)
 
 
 class PressureLoad(_Model):
-    """Experiment 2: a constant bladder lumen pressure (kPa); > 0 inflates, < 0 is inward."""
+    """Experiment 2: a bladder lumen pressure (kPa); > 0 inflates, < 0 is inward.
+
+    ``gradient_per_mm`` g (1/mm, LPS) makes it non-uniform: a lumen face at centroid c takes
+    p (1 + g . (c - c_lumen)), c_lumen the mean of the lumen face centroids (0: constant, as in the paper).
+    """
     kind: Literal["pressure"] = "pressure"
     bladder_pressure_kPa: float = -0.45
+    gradient_per_mm: Vec3 = (0.0, 0.0, 0.0)
     scale: float = Field(1.0, ge=0.0)
 
 
-Load = Annotated[Union[SurfaceLoad, PressureLoad], Field(discriminator="kind")]
+class MatchLoad(_Model):
+    """Experiment 1 as the paper's section 3.1: bladder and rectum surfaces matched (closest point)
+    to a day-2 anatomy drawn by the anatomy generator itself at the filling ``day2``
+    (solver.anatomy.day2_anatomy; synthetic anatomies only)."""
+    kind: Literal["match"] = "match"
+    day2: Filling = Filling(bladder_volume_ml=190.0, rectum_distension_mm=8.0)
+    # bladder nodes this close to the prostate stay free: the bladder neck slides with the prostate
+    # base, a tangential motion closest-point matching cannot see (it would pin the neck)
+    bladder_neck_free_mm: float = Field(10.0, ge=0.0)
+    # Gaussian smoothing of the matched offsets over each organ's surface nodes (0: raw closest points)
+    smooth_mm: float = Field(4.0, ge=0.0)
+    scale: float = Field(1.0, ge=0.0)
+
+
+Load = Annotated[Union[SurfaceLoad, PressureLoad, MatchLoad], Field(discriminator="kind")]
 
 
 # ------------------------------------------------------------------ mesh / image
@@ -241,6 +278,9 @@ class MeshSettings(_Model):
     subvoxel_margin_mm: float | None = Field(4.0, ge=0.0)
     select_level: bool = True                   # False: use levels[0] and skip the estimate
     min_organ_dice: float = Field(0.95, ge=0.0, le=1.0)  # a shipped level resolves prostate, bladder, rectum
+    # mechanical box: the image ROI grown by this on every side (coarse cells, nearest ROI label), faces fixed;
+    # 64 mm: 32 mm more changes pelvis-quick s0 exp1/exp2 region means by <= 0.021 mm (exp2 bladder wall)
+    box_margin_mm: float = Field(64.0, ge=0.0)
 
     @field_validator("coarse_voxels")
     @classmethod
@@ -264,25 +304,28 @@ class MeshSettings(_Model):
 
 
 def default_hu() -> dict[int, float]:
-    """CT numbers per canonical label (HU): typical values for pelvic CT."""
-    return {L.OUTSIDE: -1000.0, L.SOFT_TISSUE: 40.0, L.FAT: -100.0, L.PROSTATE: 45.0, L.BLADDER: 35.0,
-            L.BLADDER_LUMEN: 10.0, L.RECTUM: 38.0, L.RECTUM_LUMEN: 20.0, L.BONE: 700.0}
+    """CT numbers per canonical label (HU) from ``solver.labels.TISSUES``."""
+    return {lid: t.hu for lid, t in L.TISSUES.items()}
 
 
 def default_texture_gain() -> dict[int, float]:
-    return {L.BONE: 4.0, L.FAT: 1.5, L.BLADDER_LUMEN: 0.3, L.RECTUM_LUMEN: 2.0}
+    return {lid: t.texture_gain for lid, t in L.TISSUES.items() if t.texture_gain != 1.0}
 
 
 class ImageSettings(_Model):
     hu: dict[int, float] = Field(default_factory=default_hu)       # per label; rectal contents = rectum_lumen
     gas_hu: float = -800.0                                          # rectal gas
-    cortex_hu: float = 1100.0                                       # cortical rim of bone
+    cortex_hu: float = 1200.0                                       # cortical rim of bone
     cortex_mm: float = Field(2.0, ge=0.0)
+    trabecular_hu: float = Field(120.0, ge=0.0)   # amplitude of the marrow / trabecular pattern in bone
     texture_hu: float = Field(12.0, ge=0.0)        # smooth tissue texture that moves with the tissue
     texture_corr_mm: float = Field(3.0, ge=0.0)
     texture_gain: dict[int, float] = Field(default_factory=default_texture_gain)  # per label, 1 if absent
     noise_hu: float = Field(8.0, ge=0.0)           # acquisition noise, independent per image
-    noise_corr_mm: float = Field(0.0, ge=0.0)
+    noise_corr_mm: float = Field(0.0, ge=0.0)     # > 0: Gaussian-correlated noise (overrides noise_nps)
+    # "ramp": filtered-backprojection noise, in-plane NPS ~ |f| x Hann window (solver.imaging.ct_noise)
+    noise_nps: Literal["ramp", "white"] = "ramp"
+    noise_cutoff: float = Field(1.0, gt=0.0, le=1.0)  # Hann window cutoff, fraction of the in-plane Nyquist
 
 
 # -------------------------------------------------------------------------- scene
@@ -359,7 +402,7 @@ class Scene(_Model):
         if isinstance(scene.anatomy, ImportedAnatomy):
             a = scene.anatomy
             upd = {k: str((path.parent / getattr(a, k)).resolve()) for k in ("labels_path", "image_path")
-                   if not Path(getattr(a, k)).is_absolute()}
+                   if getattr(a, k) is not None and not Path(getattr(a, k)).is_absolute()}
             if upd:
                 scene = scene.model_copy(update={"anatomy": a.model_copy(update=upd)})
         if isinstance(scene.load, SurfaceLoad) and scene.load.target_labels_path \

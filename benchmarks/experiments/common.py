@@ -102,10 +102,14 @@ def write_json(path: str | os.PathLike, obj) -> Path:
     return path
 
 
-def bundle_path(data_dir: str | os.PathLike, case_id: str) -> Path:
-    """``<data_dir>/cases/<suite>/<case_id>.h5``, the suite being the id up to ``-s<seed>``."""
-    suite = case_id.rsplit("-s", 1)[0]
-    return Path(data_dir) / "cases" / suite / f"{case_id}.h5"
+def case_id(suite: str, anatomy: int, tag: str) -> str:
+    """The suite's case id of anatomy ``anatomy`` and case ``tag`` (exp1, exp2, ladder-x2, ...)."""
+    return f"{suite}-c{anatomy:02d}-{tag}"
+
+
+def bundle_path(data_dir: str | os.PathLike, suite: str, cid: str) -> Path:
+    """``<data_dir>/cases/<suite>/<case_id>.h5``."""
+    return Path(data_dir) / "cases" / suite / f"{cid}.h5"
 
 
 def ensure_cases(data_dir: str | os.PathLike, suite: str, case_ids: list[str], scenes=None) -> dict[str, Path]:
@@ -116,7 +120,7 @@ def ensure_cases(data_dir: str | os.PathLike, suite: str, case_ids: list[str], s
     known = {sc.case_id: sc for sc in (scenes or suite_scenes(suite))}
     out = {}
     for cid in case_ids:
-        path = bundle_path(data_dir, cid)
+        path = bundle_path(data_dir, suite, cid)
         if not path.exists():
             build_case(known[cid], Path(data_dir) / "cases", progress=False)
         out[cid] = path

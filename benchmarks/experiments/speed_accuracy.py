@@ -15,7 +15,7 @@ import itertools
 import os
 from pathlib import Path
 
-from .common import ensure_cases, trial, write_json
+from .common import case_id, ensure_cases, trial, write_json
 
 
 def grid(quick: bool = False) -> list[tuple[str, dict]]:
@@ -112,7 +112,7 @@ def plot(records: list[dict], board: list[dict], path: Path, title: str) -> None
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--suite", default="pelvis-quick")
-    ap.add_argument("--case", action="append", default=None, help="case id(s); default <suite>-s0-exp1")
+    ap.add_argument("--case", action="append", default=None, help="case id(s); default <suite>-c00-exp1")
     ap.add_argument("--data-dir", default=os.environ.get("PHYSREG_DATA_DIR", "./data"))
     ap.add_argument("--quick", action="store_true", help="a smaller grid")
     ap.add_argument("--url", default=None, help="service URL: add its leaderboard's declared runtimes")
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default="results")
     args = ap.parse_args(argv)
-    cases = args.case or [f"{args.suite}-s0-exp1"]
+    cases = args.case or [case_id(args.suite, 0, "exp1")]
     bundles = ensure_cases(args.data_dir, args.suite, cases)
     records = []
     for cid in cases:

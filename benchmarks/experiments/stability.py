@@ -15,7 +15,7 @@ import argparse
 import os
 from pathlib import Path
 
-from .common import FAIL_FOLD, FAIL_REL, ensure_cases, failure, trial, write_json
+from .common import FAIL_FOLD, FAIL_REL, case_id, ensure_cases, failure, trial, write_json
 
 METHODS = ("demons", "diffeomorphic-demons", "level-set", "viscous-fluid", "fluid-like-demons")
 
@@ -23,18 +23,18 @@ METHODS = ("demons", "diffeomorphic-demons", "level-set", "viscous-fluid", "flui
 def ladder_cases(suite: str, data_dir: str, out: Path, beyond: list[float]) -> tuple[list, list]:
     """[(scale, bundle)] of the load ladder, and [(scale, reason)] of builds that failed beyond it."""
     from solver.pipeline import build_case, bundle_path
-    from solver.scene import SurfaceLoad
     from solver.suites import suite_scenes
-    ids = {0.5: f"{suite}-s0-ladder-x0.5", 1.0: f"{suite}-s0-exp1", 2.0: f"{suite}-s0-ladder-x2",
-           4.0: f"{suite}-s0-ladder-x4"}
+    ids = {0.5: case_id(suite, 0, "ladder-x0.5"), 1.0: case_id(suite, 0, "exp1"),
+           2.0: case_id(suite, 0, "ladder-x2"), 4.0: case_id(suite, 0, "ladder-x4")}
     bundles = ensure_cases(data_dir, suite, list(ids.values()))
     rungs = [(s, bundles[cid]) for s, cid in ids.items()]
-    exp1 = next(sc for sc in suite_scenes(suite) if sc.case_id == ids[1.0])
+    top = next(sc for sc in suite_scenes(suite) if sc.case_id == ids[4.0])  # the x4 draw, scaled further
     invalid = []
     for s in beyond:
-        sc = exp1.model_copy(update={"case_id": f"{suite}-s0-ladder-x{s:g}", "suite": f"{suite}-beyond",
-                                     "name": f"{exp1.name} x{s:g}", "load": SurfaceLoad(scale=s),
-                                     "tags": {"experiment": "exp1", "ladder_scale": s}})
+        sc = top.model_copy(update={"case_id": case_id(suite, 0, f"ladder-x{s:g}"), "suite": f"{suite}-beyond",
+                                    "name": f"{top.name} x{s:g}",
+                                    "load": top.load.model_copy(update={"scale": top.load.scale * s / 4.0}),
+                                    "tags": {**top.tags, "ladder_scale": s}})
         path = bundle_path(out / "cases", sc)
         try:
             if not path.exists():

@@ -12,7 +12,7 @@ import argparse
 import os
 from pathlib import Path
 
-from .common import ensure_cases, trial, write_json
+from .common import case_id, ensure_cases, trial, write_json
 
 METHODS = {"demons": "Demons", "level-set": "Level-Set", "viscous-fluid": "Fluid Flow"}
 # Table 1 of the paper: (mean, std); ε_abs in cm.
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results")
     ap.add_argument("--timeout", type=float, default=1800.0, help="per-trial timeout, s")
     args = ap.parse_args(argv)
-    ids = {e: f"{args.suite}-s0-{e}" for e in ("exp1", "exp2")}
+    ids = {e: case_id(args.suite, 0, e) for e in ("exp1", "exp2")}
     bundles = ensure_cases(args.data_dir, args.suite, list(ids.values()))
     table, records = {"exp1": {}, "exp2": {}}, []
     meta = {"suite": args.suite, "truth": {}, "runtime": {"exp1": {}, "exp2": {}}, "params": {}}
