@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PHYSREG_DATA_DIR ?= ./data
 export PHYSREG_DATA_DIR
 
-.PHONY: setup run test verify bench clean
+.PHONY: setup run test verify bench reliability clean
 
 $(BIN)/physreg: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -25,6 +25,10 @@ test: setup
 
 verify: setup
 	$(BIN)/physreg verify
+
+# faults injected, mixed load at a fresh and a grown database, inputs tried -> RELIABILITY.md (about 10 min)
+reliability: setup
+	$(BIN)/python -m benchmarks.reliability --out RELIABILITY.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

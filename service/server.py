@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -67,22 +68,40 @@ def build_demo(settings: Settings) -> None:
         raise SystemExit(f"building the demo suite failed (exit {rc})")
 
 
-def clean_tmp(settings: Settings, now: float | None = None) -> list[Path]:
+def clean_tmp(settings: Settings, now: float | None = None, only: set[str] | None = None) -> tuple[list[Path], list[Path]]:
     """Remove partial uploads left in ``uploads/.tmp`` by a killed server: files not modified for
-    ``tmp_grace_s`` (a live upload of another process sharing the data dir keeps writing to its file).
-    Returns the removed paths."""
+    ``tmp_grace_s`` (a live upload of another process sharing the data dir keeps writing to its
+    file). ``only``: consider these file names alone. Returns (removed, kept for being too recent)."""
     tmp = settings.uploads_dir / ".tmp"
     now = time.time() if now is None else now
-    removed = []
+    removed, young = [], []
     for p in sorted(tmp.iterdir()) if tmp.is_dir() else []:
+        if only is not None and p.name not in only:
+            continue
         try:
-            if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= settings.tmp_grace_s:
-                size = p.stat().st_size
-                p.unlink()
-                removed.append(p)
-                log.info("removed partial upload %s (%d bytes)", p.name, size)
+            st = p.lstat()
+            if not p.is_file() or p.is_symlink():
+                continue
+            if now - st.st_mtime < settings.tmp_grace_s:
+                young.append(p)
+                continue
+            p.unlink()
+            removed.append(p)
+            log.info("removed partial upload %s (%d bytes)", p.name, st.st_size)
         except FileNotFoundError:
             continue
+    return removed, young
+
+
+def clean_tmp_at_start(settings: Settings) -> list[Path]:
+    """:func:`clean_tmp` now, and once more ``tmp_grace_s`` later for the files that were too recent
+    at start (a restart right after a kill), if they have not been touched since."""
+    removed, young = clean_tmp(settings)
+    if young:
+        names = {p.name for p in young}
+        timer = threading.Timer(settings.tmp_grace_s + 1.0, clean_tmp, args=(settings,), kwargs={"only": names})
+        timer.daemon = True
+        timer.start()
     return removed
 
 
@@ -90,7 +109,7 @@ def prepare(settings: Settings, demo: bool = True) -> list[str]:
     """The prestart order: wait for the DB, ``alembic upgrade head``, then seed the cases; partial
     uploads of an earlier process are removed first."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    clean_tmp(settings)
+    clean_tmp_at_start(settings)
     wait_for_database(settings.database_url)
     migrate(settings.database_url)
     cases = register_cases(settings)

@@ -195,19 +195,28 @@ def test_killed_upload_leaves_a_temp_file_that_a_restart_removes(world):
         assert (world["data_dir"] / _sub(world, stored).file_path).is_file()  # stored uploads untouched
 
 
-def test_clean_tmp_keeps_files_still_being_written(tmp_path):
+def test_clean_tmp_keeps_recent_files_then_removes_them_once_untouched(tmp_path):
     from service.config import Settings
-    from service.server import clean_tmp
+    from service.server import clean_tmp, clean_tmp_at_start
 
-    settings = Settings(data_dir=tmp_path, tmp_grace_s=60)
+    settings = Settings(data_dir=tmp_path, tmp_grace_s=0.5)
     tmp = settings.uploads_dir / ".tmp"
     tmp.mkdir(parents=True)
-    old, fresh = tmp / "tmp-old.npy", tmp / "tmp-fresh.npy"
-    for p in (old, fresh):
+    old, fresh, busy = tmp / "tmp-old.npy", tmp / "tmp-fresh.npy", tmp / "tmp-busy.npy"
+    for p in (old, fresh, busy):
         p.write_bytes(b"x" * 10)
     os.utime(old, (time.time() - 120, time.time() - 120))
-    assert clean_tmp(settings) == [old]
-    assert fresh.exists() and not old.exists()
+    assert clean_tmp_at_start(settings) == [old]
+    assert fresh.exists() and busy.exists() and not old.exists()
+    late = tmp / "tmp-late.npy"  # an upload of this process after start: never the timer's business
+    late.write_bytes(b"z" * 10)
+    os.utime(late, (time.time() - 120, time.time() - 120))
+    t_end = time.monotonic() + 10
+    while fresh.exists() and time.monotonic() < t_end:  # a live upload keeps writing until the second pass
+        busy.write_bytes(b"y" * 10)
+        time.sleep(0.02)
+    assert not fresh.exists() and busy.exists() and late.exists()
+    assert clean_tmp(settings, only={"tmp-late.npy"})[0] == [late]
 
 
 # -- broker down ---------------------------------------------------------------------
