@@ -96,6 +96,17 @@ def _wait_scoring(url: str, ids: list[int], timeout_s: float = 10.0) -> int | No
     return None
 
 
+def _until(url: str, sid: int, pred, timeout_s: float = 60.0) -> float:
+    """Monotonic time at which submission ``sid``'s status first satisfies ``pred`` (polled every 20 ms)."""
+    t_end = time.monotonic() + timeout_s
+    with httpx.Client(timeout=10) as c:
+        while time.monotonic() < t_end:
+            if pred(status(c, url, sid)):
+                break
+            time.sleep(0.02)
+    return time.monotonic()
+
+
 def _healthy(url: str, timeout_s: float = 10.0) -> bool:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -111,7 +122,7 @@ def _healthy(url: str, timeout_s: float = 10.0) -> bool:
 def scoring_child_kills(lab: Lab, rounds: int) -> dict:
     """SIGKILL the embedded scoring child while it scores (found in 'scoring' over the API)."""
     server = lab.server("child").start()
-    accepted, mid, retake, survived = [], 0, [], 0
+    accepted, mid, retake, reclaim, survived = [], 0, [], [], 0
     try:
         for r in range(rounds):
             ids = _burst(lab, server.url, 3, f"child{r}")
@@ -124,6 +135,8 @@ def scoring_child_kills(lab: Lab, rounds: int) -> dict:
             t_kill = time.monotonic()
             mid += sid is not None
             if sid is not None:
+                reclaim.append(_until(server.url, sid, lambda st: st["attempts"] >= 2 and st["status"] != "queued")
+                               - t_kill)
                 final = wait_final(server.url, [sid], timeout_s=120, interval_s=0.05)
                 if final.get(sid, {}).get("status") == "scored":
                     retake.append(time.monotonic() - t_kill)
@@ -133,6 +146,7 @@ def scoring_child_kills(lab: Lab, rounds: int) -> dict:
         server.stop()
     return _result("scoring child SIGKILL", "kill -9 of the embedded scoring process while it scores", rounds,
                    survived, accepted, final, mid_score=mid,
+                   kill_to_claimed_again_s=[round(t, 2) for t in reclaim],
                    kill_to_scored_s=[round(t, 2) for t in retake])
 
 

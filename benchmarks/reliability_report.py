@@ -24,8 +24,14 @@ def _faults(faults: list[dict]) -> list[str]:
     tot = [sum(f.get(k, 0) for f in faults if "skipped" not in f) for k in ("injected", "survived", "accepted", "lost")]
     rows.append(["**total**", "", *tot])
     return (_table(["fault", "how", "injected", "survived", "accepted uploads", "lost"], rows)
-            + ["", "Details per scenario (`mid_score`: kills that landed while a submission was in `scoring`; "
-               "`max_attempts_seen`: the most scoring attempts any accepted submission needed):", ""]
+            + ["", "**survived**: the service recovered with no operator: the API kept answering and a new scoring "
+               "child took over (scoring child); no process was left behind and the restart recovered the work "
+               "(API); the partial file was gone after the restart (upload cut); exactly the excess got 429 and "
+               "none of it was stored (backlog); every upload was accepted (broker down); a new worker came up "
+               "(Celery worker).", "",
+               "Details per scenario (`mid_score`: kills that landed while a submission was in `scoring`; "
+               "`max_attempts_seen`: the most scoring attempts any accepted submission needed; times include "
+               "starting a new scoring process, which imports the solver):", ""]
             + notes + skipped)
 
 
@@ -55,7 +61,8 @@ def _load(load: dict) -> list[str]:
         r = load[phase]
         out.append(f"- {phase}: {r['clients']} closed-loop clients for {r['duration_s']} s; "
                    f"{r['uploads_accepted']} uploads accepted, all scored {r['drain_s']} s after the load ended, "
-                   f"lost = {r['lost']}. Server RSS (API + scoring child, MB) over time: {_rss(r['rss_mb'])}.")
+                   f"lost = {r['lost']}. Server RSS (API + scoring child, MB) over the load and the drain: "
+                   f"{_rss(r['rss_mb'])}.")
     return out
 
 
@@ -68,9 +75,10 @@ def _inputs(inputs: dict | None) -> list[str]:
         for k in tot:
             tot[k] += c.get(k, 0)
     rows.append(["**total**", sum(tot.values()), tot["passed"], tot["failed"], tot["skipped"]])
-    return (["Each test case sends one input (a malformed file or HTTP request) and checks the expected code, "
-             "the JSON error and that nothing stored changed; most run once per database backend (SQLite and "
-             "PostgreSQL), so a case counts once per backend. Modules: " + ", ".join(f"`{m}`" for m in inputs["modules"])
+    return (["Test cases of the modules that send malformed, hostile or valid files and HTTP requests to the "
+             "service, counted from pytest's JUnit XML of this run (one case = one test function x parameter; "
+             "most run once per database backend, SQLite and PostgreSQL, and then count twice). Modules: "
+             + ", ".join(f"`{m}`" for m in inputs["modules"])
              + f" (pytest exit {inputs['pytest_exit']}, {inputs['wall_s']} s).", ""]
             + _table(["module", "cases", "passed", "failed", "skipped"], rows))
 

@@ -88,6 +88,7 @@ class EmbeddedWorker:
         self.session_factory, self.settings = session_factory, settings
         self.cache = TruthCache(settings.truth_cache_size)
         self._pool: ProcessPoolExecutor | None = None
+        self._child_pid = 0
         self._q: queue.Queue[int | None] = queue.Queue()
         self._pending: set[int] = set()
         self._lock = threading.Lock()
@@ -141,8 +142,10 @@ class EmbeddedWorker:
             return
         if self._pool is None:
             self._pool = self._new_pool()
+            self._child_pid = self._pool.submit(os.getpid).result()
+        future = self._pool.submit(_child_score, sid)
         try:
-            self._pool.submit(_child_score, sid).result()
+            self._wait(future, sid)
         except BrokenProcessPool:
             log.error("the scoring process died on submission %s; it is retaken now", sid)
             self._pool.shutdown(wait=True, cancel_futures=True)  # reaps the dead child
@@ -150,6 +153,37 @@ class EmbeddedWorker:
             self._sweep_now = True
         finally:
             bump_generation()  # the child changed scores: drop this process's cached leaderboards
+
+    def _lease_left_s(self, sid: int) -> float | None:
+        """Seconds left on the attempt's lease; None while it is queued; 0 once it is no longer scoring."""
+        from .models import Submission, utcnow
+
+        with self.session_factory() as s:
+            sub = s.get(Submission, sid)
+            if sub is not None and sub.status == "queued":
+                return None
+            if sub is None or sub.status != "scoring" or sub.lease_expires_at is None:
+                return 0.0
+            return (sub.lease_expires_at - utcnow()).total_seconds()
+
+    def _wait(self, future, sid: int) -> None:
+        """The child's result; a child that is still busy after its attempt's lease ran out (hung, its
+        heartbeat perhaps still beating) is killed, which raises BrokenProcessPool."""
+        timeout, claimed_wait = self.settings.lease_s, False
+        while True:
+            try:
+                return future.result(timeout=timeout)
+            except TimeoutError:
+                left = self._lease_left_s(sid)
+                if left is None and not claimed_wait:  # not claimed yet (the child is starting): once more
+                    claimed_wait, timeout = True, self.settings.lease_s
+                    continue
+                if left is not None and left > 0:
+                    timeout = left + 1.0
+                    continue
+            log.error("the scoring process is still busy with submission %s after its lease; killing it", sid)
+            os.kill(self._child_pid, signal.SIGKILL)
+            return future.result()
 
     def _next(self) -> int | None:
         """The next id, or None after a sweep tick."""

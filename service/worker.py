@@ -58,12 +58,13 @@ class LeaseSweeper:
         from sqlalchemy import select
 
         from service import crud
+        from service.db import writing
         from service.heartbeat import expire_dead
         from service.models import Submission, utcnow
 
-        with self.factory() as s:
+        with writing(self.factory()) as s:
             expire_dead(s, self.settings.heartbeat_timeout_s)
-        with self.factory() as s:
+        with writing(self.factory()) as s:
             now = utcnow()
             stale = set(s.scalars(select(Submission.id).where(
                 Submission.status == "scoring", Submission.lease_expires_at < now)))
@@ -71,8 +72,8 @@ class LeaseSweeper:
             queued = crud.requeue_stale(s, self.settings.max_attempts)
         ids = queued if republish_all else [i for i in queued if i in stale or i in old]
         for sid in ids:
-            self.enqueue(sid)
-            self._published[sid] = time.monotonic()
+            if self.enqueue(sid) is not False:  # a failed publish is tried again at the next sweep
+                self._published[sid] = time.monotonic()
         if ids:
             log.info("sweep published %d submission(s): %s", len(ids), ids[:20])
         return ids

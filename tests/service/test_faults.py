@@ -151,6 +151,18 @@ def test_killed_scoring_child_is_retaken_at_once(world):
     assert waited < 30, server.log()
 
 
+def test_hung_scoring_child_is_killed_after_its_lease_and_retaken(world):
+    env = {**world["env"], "PHYSREG_LEASE_S": "6"}  # heartbeat timeout stays 300 s: the lease decides
+    with Server(env, world["tmp"] / "a.log") as server:
+        with pinned_upload(world, server, "hung") as sid:
+            child = scoring_child(server.proc.pid)
+            os.kill(child, signal.SIGSTOP)  # alive, silent, never finishing
+        wait_for(lambda: _sub(world, sid).status in ("scored", "failed"), timeout=40)
+        assert scoring_child(server.proc.pid) != child
+    assert not os.path.exists(f"/proc/{child}") or open(f"/proc/{child}/stat").read().split(")")[1].split()[0] == "Z"
+    _assert_scored_once(world, sid, attempts=2)
+
+
 def test_killed_api_leaves_no_process_and_a_restart_retakes_at_once(world):
     server = Server(world["env"], world["tmp"] / "a.log").start()
     try:
@@ -226,7 +238,7 @@ from .test_celery import celery_worker, redis_env  # noqa: E402,F401 - the real 
 def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, redis_env):
     env = {**world["env"], **redis_env["env"], "PHYSREG_BROKER_URL": "redis://127.0.0.1:1/0"}
     worker_env = {"PHYSREG_REPUBLISH_AFTER_S": "1", "PHYSREG_SWEEP_INTERVAL_S": "0.5",
-                  "PHYSREG_HEARTBEAT_TIMEOUT_S": "300"}
+                  "PHYSREG_HEARTBEAT_TIMEOUT_S": "300", "PHYSREG_LEASE_S": "600"}  # one attempt each
     log_w = world["tmp"] / "worker.log"
     with celery_worker({**redis_env, "env": {**redis_env["env"], **worker_env}}, world["data_dir"], world["url"],
                        log_w):
