@@ -5,15 +5,18 @@ import logging
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
+from fastapi_offline import FastAPIOffline
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .api.deps import ApiError
-from .api.routes import admin, cases, health, leaderboard, methods, pages, submissions, suites
+from .api.errors import error_body, http_status
+from .api.routes import admin, case_pages, cases, health, leaderboard, methods, pages, submissions, suites
 from .config import Settings
 from .db import make_engine, make_session_factory
+from .http_limits import RequestLimits
 from .ingest import IngestError
 
 log = logging.getLogger(__name__)
@@ -24,14 +27,10 @@ ERROR_CODES = {400: "bad_request", 401: "unauthorized", 403: "forbidden", 404: "
                422: "invalid_request", 429: "rate_limited"}
 
 
-def error_body(code: str, message: str, hint: str = "") -> dict:
-    return {"error": {"code": code, "message": message, "hint": hint}}
-
-
 def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(IngestError)
     async def _ingest(_: Request, exc: IngestError):
-        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=exc.status)
+        return JSONResponse(error_body(exc.code, exc.message, exc.hint), status_code=http_status(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
@@ -40,6 +39,11 @@ def _install_error_handlers(app: FastAPI) -> None:
         else:
             body = error_body(ERROR_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(exc.detail))
         return JSONResponse(body, status_code=exc.status_code, headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception):  # still logged by Starlette; the client gets JSON
+        return JSONResponse(error_body("internal_error", "internal server error; the details are in the service log"),
+                            status_code=500)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):
@@ -67,6 +71,9 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     async def lifespan(app: FastAPI):
         from . import queue
         from .embedded import EmbeddedWorker
+        from .storage import clean_tmp
+
+        clean_tmp(settings.uploads_dir)  # temp files of uploads killed mid-way
 
         worker = None
         if settings.embedded and settings.embedded_worker:
@@ -83,7 +90,8 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
             if owned_engine is not None:
                 owned_engine.dispose()
 
-    app = FastAPI(title="PhysReg Bench", version="0.1.0", lifespan=lifespan,
+    # Swagger UI and ReDoc from files the package ships: /docs works without internet access.
+    app = FastAPIOffline(title="PhysReg Bench", version="0.1.0", lifespan=lifespan,
                   description="Physically based validation of deformable image registration: download cases, "
                               "upload recovered displacement fields, read per-region scores and the leaderboard. "
                               "Errors are `{\"error\": {\"code\", \"message\", \"hint\"}}`.")
@@ -93,6 +101,9 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     from .leaderboard import BoardCache
 
     app.state.board_cache = BoardCache(settings.leaderboard_cache_s)
+    from .observability import RequestIdMiddleware, metrics_registry
+
+    app.state.metrics = metrics_registry(session_factory)
     _install_error_handlers(app)
     # Added first, so it sits inside any middleware added below (CORS headers still apply to it).
     app.add_middleware(leaderboard.FastPath, path=API_PREFIX + leaderboard.router.prefix)
@@ -101,8 +112,11 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
 
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
+    app.add_middleware(RequestIdMiddleware)  # every log line of a request carries its id
+    app.add_middleware(RequestLimits)  # last added = outermost: before CORS, the fast path and every route
     app.include_router(health.router)
     app.include_router(pages.router)
+    app.include_router(case_pages.router)
     for r in (suites.router, cases.router, methods.router, submissions.router, leaderboard.router, admin.router):
         app.include_router(r, prefix=API_PREFIX)
     return app

@@ -14,6 +14,7 @@ from . import crud
 from .config import Settings
 from .db import writing
 from .models import Submission, utcnow
+from .observability import bind_submission_id
 
 log = logging.getLogger(__name__)
 
@@ -69,11 +70,9 @@ def default_cache(settings: Settings) -> TruthCache:
 
 
 def _diagnose(truth, field, path: Path, filename: str, declared, scores: dict) -> list:
-    """Warnings from service.diagnostics (public cases only; absent module: none)."""
-    try:
-        from service.diagnostics import diagnose
-    except ImportError:
-        return []
+    """Warnings from service.diagnostics (public cases only)."""
+    from service.diagnostics import diagnose
+
     try:
         return list(diagnose(truth, field=field, declared=declared, path=path, filename=filename, scores=scores) or [])
     except Exception as exc:  # noqa: BLE001 - a diagnostic never fails a submission
@@ -81,6 +80,7 @@ def _diagnose(truth, field, path: Path, filename: str, declared, scores: dict) -
         return [{"code": "diagnostics_failed", "message": f"diagnostics could not run: {exc}"}]
 
 
+@bind_submission_id
 def process_submission(submission_id: int, session_factory: sessionmaker[Session], settings: Settings,
                        cache: TruthCache | None = None) -> None:
     """Score one submission. Idempotent: scored/failed submissions and live leases are left alone.

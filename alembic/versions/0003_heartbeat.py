@@ -4,7 +4,7 @@ A scorer that stops beating (killed, its host gone) has its work retaken long be
 runs out; a restarted server retakes at once the work whose scorer process no longer exists.
 
 Revision ID: 0003
-Revises: 0001
+Revises: 0002_hidden
 """
 from typing import Sequence, Union
 
@@ -12,8 +12,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0003"
-# Set to the head of main when merging (another branch adds 0002).
-down_revision: Union[str, Sequence[str], None] = "0001"
+down_revision: Union[str, Sequence[str], None] = "0002_hidden"
 branch_labels: Union[str, Sequence[str], None] = None
 depends_on: Union[str, Sequence[str], None] = None
 
