@@ -33,11 +33,13 @@ from .reliability_report import render
 
 log = logging.getLogger(__name__)
 
-# Test modules whose cases are malformed or hostile inputs (globs; absent ones are skipped).
+# Test modules whose cases are malformed, hostile or valid inputs (globs; absent ones are skipped).
 INPUT_TESTS = ("tests/service/test_ingest*.py", "tests/service/test_malformed*.py", "tests/service/test_inputs*.py",
-               "tests/service/test_bad_input*.py", "tests/service/test_http_inputs*.py",
+               "tests/service/test_bad_input*.py", "tests/service/test_http*.py", "tests/service/test_names*.py",
                "tests/service/test_limits*.py", "tests/service/test_security*.py", "tests/service/test_property*.py",
-               "tests/service/test_openapi*.py", "tests/service/test_hidden*.py", "tests/service/test_api.py")
+               "tests/service/test_openapi*.py", "tests/service/test_api.py")
+# Test modules that run differential probes against hidden suites.
+POLICY_TESTS = ("tests/service/test_hidden_policy*.py",)
 FAULT_CASE = (80, 80, 48)  # 307k voxels: scoring lasts long enough to be caught mid-score
 LOAD_CASE = (32, 32, 24)
 
@@ -125,9 +127,12 @@ def run_load(tmp: Path, cfg: Config) -> dict:
     return res
 
 
-def run_inputs(tmp: Path) -> dict:
-    mods = sorted({str(p.relative_to(REPO)) for g in INPUT_TESTS for p in REPO.glob(g)})
-    xml = tmp / "inputs.xml"
+def run_tests(tmp: Path, globs: tuple[str, ...], name: str) -> dict:
+    """Run the test modules matching ``globs`` with --junitxml; count cases per module and outcome."""
+    mods = sorted({str(p.relative_to(REPO)) for g in globs for p in REPO.glob(g)})
+    if not mods:
+        return {"modules": [], "per_module": {}, "pytest_exit": None, "wall_s": 0.0, "tail": []}
+    xml = tmp / f"{name}.xml"
     t = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"--junitxml={xml}",
                            *mods], cwd=REPO, capture_output=True, text=True)
@@ -170,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
         tmp = Path(tmp)
         report["faults"] = run_faults(tmp, cfg)
         report["load"] = run_load(tmp, cfg)
-        report["inputs"] = None if args.skip_inputs else run_inputs(tmp)
+        report["inputs"] = None if args.skip_inputs else run_tests(tmp, INPUT_TESTS, "inputs")
+        report["policy_tests"] = None if args.skip_inputs else run_tests(tmp, POLICY_TESTS, "policy")
     report["hidden_policy"] = hidden_policy_anchor()
     report["wall_s"] = round(time.monotonic() - t0, 1)
     Path(args.out).write_text(render(report))

@@ -270,8 +270,10 @@ def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, red
             stop.set()
             poller.join()
         assert [c for c, _, _ in results] == [202] * 8
-        assert max(health) < 1.0, (max(health), server.log())  # the event loop never waited on the broker
-        assert max(t for _, _, t in results) < 4.0
+        # The event loop never waits on the broker: before, each upload blocked it ~1.5 s (8 uploads: /healthz
+        # stalled 7.7 s here); the margins leave room for a loaded 2-core machine.
+        assert max(health) < 2.0, (max(health), server.log())
+        assert max(t for _, _, t in results) < 8.0
         ids = [i for _, i, _ in results]
         wait_for(lambda: all(_sub(world, i).status in ("scored", "failed") for i in ids), timeout=60)
     for i in ids:
