@@ -12,7 +12,6 @@ from contextlib import contextmanager
 from datetime import timedelta
 
 import httpx
-import numpy as np
 import pytest
 from sqlalchemy import func, select
 
