@@ -165,11 +165,13 @@ def test_database_outage_is_retried_then_scored(backend, fresh_db, data_dir, red
     url, factory = fresh_db
     case = write_case(data_dir)
     register(factory, case)
-    sid = add_submission(factory, _settings(data_dir, url, redis_env), "affine-1", truth_inverse(case))
     admin, db = _c._pg_admin_url(), url.rsplit("/", 1)[1]
     log_path = tmp_path / "worker.log"
     with celery_worker(redis_env, data_dir, url, log_path):
         wait_for(lambda: b" ready." in log_path.read_bytes(), timeout=30)
+        # Added after the worker's start-up sweep, so that the only message is the one sent while the
+        # database is down (a start-up publish could be claimed before the outage begins).
+        sid = add_submission(factory, _settings(data_dir, url, redis_env), "affine-1", truth_inverse(case))
         _c._pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
         _c._pg_exec(admin, f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{db}'")
         try:
