@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PHYSREG_DATA_DIR ?= ./data
 export PHYSREG_DATA_DIR
 
-.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed
+.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability
 
 $(BIN)/physreg: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -46,6 +46,10 @@ stability: setup
 
 fluid-speed: setup
 	$(BIN)/python -m benchmarks.fluid_speed $(ARGS)
+
+# faults injected, mixed load at a fresh and a grown database, inputs tried -> RELIABILITY.md (about 10 min)
+reliability: setup
+	$(BIN)/python -m benchmarks.reliability --out RELIABILITY.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

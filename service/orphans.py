@@ -40,7 +40,8 @@ def in_use(p: Path) -> bool:
     return False
 
 
-def _remove_if_unused(p: Path) -> bool:
+def remove_if_unused(p: Path) -> bool:
+    """Delete ``p`` unless a live receiver holds its lock; True if it was deleted."""
     try:
         fd = lock_in_use(p)
     except BlockingIOError:
@@ -65,7 +66,7 @@ def clean_tmp(uploads_dir: Path, older_than_s: float = 0.0) -> list[Path]:
     for p in sorted(tmp.iterdir()):
         try:
             if p.is_file() and not p.is_symlink() and now - p.stat().st_mtime >= older_than_s \
-                    and _remove_if_unused(p):
+                    and remove_if_unused(p):
                 removed.append(p)
         except OSError as exc:
             log.warning("could not remove a leftover upload temp file: %s", exc)
@@ -127,7 +128,7 @@ def remove_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
             if p in found.stored:
                 p.unlink()
                 removed.append(p)
-            elif _remove_if_unused(p):
+            elif remove_if_unused(p):
                 removed.append(p)
         except FileNotFoundError:
             pass

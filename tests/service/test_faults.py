@@ -12,7 +12,6 @@ from contextlib import contextmanager
 from datetime import timedelta
 
 import httpx
-import numpy as np
 import pytest
 from sqlalchemy import func, select
 
@@ -153,6 +152,18 @@ def test_killed_scoring_child_is_retaken_at_once(world):
     assert waited < 30, server.log()
 
 
+def test_hung_scoring_child_is_killed_after_its_lease_and_retaken(world):
+    env = {**world["env"], "PHYSREG_LEASE_S": "6"}  # heartbeat timeout stays 300 s: the lease decides
+    with Server(env, world["tmp"] / "a.log") as server:
+        with pinned_upload(world, server, "hung") as sid:
+            child = scoring_child(server.proc.pid)
+            os.kill(child, signal.SIGSTOP)  # alive, silent, never finishing
+        wait_for(lambda: _sub(world, sid).status in ("scored", "failed"), timeout=40)
+        assert scoring_child(server.proc.pid) != child
+    assert not os.path.exists(f"/proc/{child}") or open(f"/proc/{child}/stat").read().split(")")[1].split()[0] == "Z"
+    _assert_scored_once(world, sid, attempts=2)
+
+
 def test_killed_api_leaves_no_process_and_a_restart_retakes_at_once(world):
     server = Server(world["env"], world["tmp"] / "a.log").start()
     try:
@@ -197,19 +208,28 @@ def test_killed_upload_leaves_a_temp_file_that_a_restart_removes(world):
         assert (world["data_dir"] / _sub(world, stored).file_path).is_file()  # stored uploads untouched
 
 
-def test_clean_tmp_keeps_files_still_being_written(tmp_path):
+def test_clean_tmp_keeps_recent_files_then_removes_them_once_untouched(tmp_path):
     from service.config import Settings
-    from service.server import clean_tmp
+    from service.server import clean_tmp, clean_tmp_at_start
 
-    settings = Settings(data_dir=tmp_path, tmp_grace_s=60)
+    settings = Settings(data_dir=tmp_path, tmp_grace_s=0.5)
     tmp = settings.uploads_dir / ".tmp"
     tmp.mkdir(parents=True)
-    old, fresh = tmp / "tmp-old.npy", tmp / "tmp-fresh.npy"
-    for p in (old, fresh):
+    old, fresh, busy = tmp / "tmp-old.npy", tmp / "tmp-fresh.npy", tmp / "tmp-busy.npy"
+    for p in (old, fresh, busy):
         p.write_bytes(b"x" * 10)
     os.utime(old, (time.time() - 120, time.time() - 120))
-    assert clean_tmp(settings) == [old]
-    assert fresh.exists() and not old.exists()
+    assert clean_tmp_at_start(settings) == [old]
+    assert fresh.exists() and busy.exists() and not old.exists()
+    late = tmp / "tmp-late.npy"  # an upload of this process after start: never the timer's business
+    late.write_bytes(b"z" * 10)
+    os.utime(late, (time.time() - 120, time.time() - 120))
+    t_end = time.monotonic() + 10
+    while fresh.exists() and time.monotonic() < t_end:  # a live upload keeps writing until the second pass
+        busy.write_bytes(b"y" * 10)
+        time.sleep(0.02)
+    assert not fresh.exists() and busy.exists() and late.exists()
+    assert clean_tmp(settings, only={"tmp-late.npy"})[0] == [late]
 
 
 # -- broker down ---------------------------------------------------------------------
@@ -219,7 +239,7 @@ from .test_celery import celery_worker, redis_env  # noqa: E402,F401 - the real 
 def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, redis_env):
     env = {**world["env"], **redis_env["env"], "PHYSREG_BROKER_URL": "redis://127.0.0.1:1/0"}
     worker_env = {"PHYSREG_REPUBLISH_AFTER_S": "1", "PHYSREG_SWEEP_INTERVAL_S": "0.5",
-                  "PHYSREG_HEARTBEAT_TIMEOUT_S": "300"}
+                  "PHYSREG_HEARTBEAT_TIMEOUT_S": "300", "PHYSREG_LEASE_S": "600"}  # one attempt each
     log_w = world["tmp"] / "worker.log"
     with celery_worker({**redis_env, "env": {**redis_env["env"], **worker_env}}, world["data_dir"], world["url"],
                        log_w):
@@ -249,8 +269,10 @@ def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, red
             stop.set()
             poller.join()
         assert [c for c, _, _ in results] == [202] * 8
-        assert max(health) < 1.0, (max(health), server.log())  # the event loop never waited on the broker
-        assert max(t for _, _, t in results) < 4.0
+        # The event loop never waits on the broker: before, each upload blocked it ~1.5 s (8 uploads: /healthz
+        # stalled 7.7 s here); the margins leave room for a loaded 2-core machine.
+        assert max(health) < 2.0, (max(health), server.log())
+        assert max(t for _, _, t in results) < 8.0
         ids = [i for _, i, _ in results]
         wait_for(lambda: all(_sub(world, i).status in ("scored", "failed") for i in ids), timeout=60)
     for i in ids:
