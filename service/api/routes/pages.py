@@ -156,10 +156,13 @@ def leaderboard_page(suite: str, session: SessionDep, region: str = "prostate", 
     notes = [f"Columns: {escape(main['metric'])} {escape(stat)} [{escape(main['unit'])}] as mean(std) over cases, "
              f"{escape(main['better'])} is better; ranked by <b>{escape(region)}</b>. Click a header to sort.",
              escape(main["coverage_rule"]).capitalize() + "."]
-    if main.get("uncertainty_note"):
-        notes.append("Truth uncertainty: " + escape(main["uncertainty_note"]) + ".")
+    if main.get("truth_uncertainty_mm") is not None:
+        notes.append(f"<span class='uncertainty'>Truth uncertainty {main['truth_uncertainty_mm']:.3g} mm: "
+                     f"{escape(main['uncertainty_note'])}.</span>")
     if not main["per_case_visible"]:
-        notes.append("Hidden suite: rounded aggregates only (README, Hidden-suite policy).")
+        notes.append(f"Hidden suite: aggregates over all cases only, rounded to {main['ladder_step']:g}; a team's "
+                     "later method is shown only if it beats the team's best by more than that (README, "
+                     "Hidden-suite policy).")
     from solver.scoring import REGIONS
 
     region_doc = "".join(f"<li><b>{escape(r.name)}</b>: {escape(r.description)}</li>" for r in REGIONS.values())
