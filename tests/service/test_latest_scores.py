@@ -81,7 +81,7 @@ def test_truth_uncertainty_beside_the_scores(api, data_dir):
     text = api.client.get("/api/v1/leaderboard", params={"suite": "us", "format": "csv"}).text
     assert [float(r["truth_uncertainty_mm"]) for r in csv.DictReader(io.StringIO(text))] == \
         [pytest.approx(0.03)] * len(b["rows"])
-    page = api.client.get("/leaderboard/us").text
+    page = api.client.get("/leaderboard/us", params={"region": "domain"}).text  # the page defaults to prostate
     assert "Truth uncertainty 0.03 mm" in page and "not significant" in page
     # a case without it for the region, or a metric not in mm: omitted, not guessed
     for params in ({"region": "prostate"}, {"metric": "dice"}):
