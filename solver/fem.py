@@ -153,7 +153,21 @@ def assemble_elasticity(nodes, tets, lam, mu, pattern: SparsityPattern | None = 
         pattern = sparsity_pattern(tets, N)
     G, vol = _gradients_soa(nodes, tets)
     V = np.abs(vol)
-    lv, mv = lam * V, mu * V
+    return assemble_blocks(pattern, G, G, lam * V, mu * V, mu * V)
+
+
+def assemble_blocks(pattern: SparsityPattern, G: np.ndarray, H: np.ndarray, lv: np.ndarray,
+                    tv: np.ndarray, mv: np.ndarray) -> sp.csr_matrix:
+    """Symmetric (3N, 3N) matrix of the P1 operator shared by linear and neo-Hookean elasticity.
+
+    Element block K[(i,a),(j,b)] = lv H[a,i] H[b,j] + tv H[b,i] H[a,j] + delta_ab mv (g_i . g_j), with
+    G, H (3, 4, M) (component, vertex, element) and per-element weights (M,). Linear elasticity is
+    H = G, lv = lam V, tv = mv = mu V; the neo-Hookean tangent is H = F^-T G, lv = lam V,
+    tv = (mu - lam ln J) V, mv = mu V (solver.hyperelastic). Computed for the 6 upper components
+    (a <= b) over contiguous per-element vectors, summed into the precomputed block pattern; the
+    lower components come from symmetry.
+    """
+    M, N = G.shape[2], pattern.n_nodes
     nnzb = len(pattern.indices)
     data = np.empty((nnzb, 3, 3))
     c = np.empty((16, M))
@@ -161,9 +175,9 @@ def assemble_elasticity(nodes, tets, lam, mu, pattern: SparsityPattern | None = 
         for b in range(a, 3):
             for s in range(0, M, BLOCK):   # element values, blockwise (cache-friendly)
                 sl = slice(s, min(s + BLOCK, M))
-                Ga, Gb = G[a][:, sl], G[b][:, sl]            # (4, m)
-                blk = (lv[sl] * Ga)[:, None, :] * Gb[None, :, :]   # (4 i, 4 j, m): pair 4 i + j
-                blk += (mv[sl] * Gb)[:, None, :] * Ga[None, :, :]
+                Ha, Hb = H[a][:, sl], H[b][:, sl]            # (4, m)
+                blk = (lv[sl] * Ha)[:, None, :] * Hb[None, :, :]   # (4 i, 4 j, m): pair 4 i + j
+                blk += (tv[sl] * Hb)[:, None, :] * Ha[None, :, :]
                 if a == b:
                     g = G[:, :, sl]
                     blk += mv[sl] * np.einsum("kim,kjm->ijm", g, g)

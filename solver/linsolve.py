@@ -144,7 +144,7 @@ def _vcycle(ml, kind: str = "V"):
     return LinearOperator((n, n), matvec=apply, dtype=np.float64)
 
 
-def _cg(A, b, x0, tol_abs: float, maxiter: int, M=None) -> tuple[np.ndarray, int]:
+def pcg(A, b, x0, tol_abs: float, maxiter: int, M=None) -> tuple[np.ndarray, int]:
     """Preconditioned CG on the absolute residual norm; returns (x, iterations).
 
     Written out so that the stopping test is explicit and the iteration count is exact.
@@ -171,6 +171,35 @@ def _cg(A, b, x0, tol_abs: float, maxiter: int, M=None) -> tuple[np.ndarray, int
         p += z
         rz = rz_new
     return x, it
+
+
+def amg_hierarchy(A, B, settings: SolverSettings, blocked: bool):
+    """pyamg smoothed-aggregation hierarchy of the condensed SPD matrix A with near-null space B.
+
+    When whole nodes are free (``blocked``), the free dofs keep the 3x3 node blocks: the setup then
+    aggregates nodes (BSR input), 25-30 % faster here, and the fine-level smoother still runs on
+    the CSR matrix (pointwise Gauss-Seidel, faster than pyamg's BSR kernels).
+    """
+    import pyamg
+
+    A_setup = sp.bsr_matrix(A, blocksize=(3, 3)) if blocked else A
+    ml = pyamg.smoothed_aggregation_solver(
+        A_setup, B=B, strength=_to_tuple(settings.strength), aggregate=_to_tuple(settings.aggregate),
+        smooth=_to_tuple(settings.smooth), presmoother=_to_tuple(settings.presmoother),
+        postsmoother=_to_tuple(settings.postsmoother), max_levels=settings.max_levels,
+        improve_candidates=_to_candidates(settings.improve_candidates),
+        max_coarse=settings.max_coarse, coarse_solver=settings.coarse_solver)
+    if blocked:
+        from pyamg.relaxation.smoothing import change_smoothers
+
+        ml.levels[0].A = A
+        change_smoothers(ml, _to_tuple(settings.presmoother), _to_tuple(settings.postsmoother))
+    return ml
+
+
+def preconditioner(ml, settings: SolverSettings):
+    """The multigrid cycle of ``settings.cycle`` as a linear operator (zero initial guess)."""
+    return _vcycle(ml, settings.cycle)
 
 
 def solve_elasticity(K, f, fixed_dofs, fixed_values, settings: SolverSettings | None = None,
@@ -229,31 +258,15 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
     else:
         Mop = None
         if settings.method == "amg-cg":
-            import pyamg
             t = time.perf_counter()
             B = None
             if settings.use_rigid_body_modes:
                 if nodes is None:
                     raise ValueError("amg-cg with rigid-body modes needs the mesh nodes")
                 B = rigid_body_modes(nodes)[free]
-            # when whole nodes are fixed, the free dofs keep the 3x3 node blocks: the setup then
-            # aggregates nodes (BSR input), 25-30 % faster here, and the fine-level smoother still
-            # runs on the CSR matrix (pointwise Gauss-Seidel, faster than pyamg's BSR kernels)
             blocked = _node_blocked(free)
             info.amg_node_blocks = blocked
-            A_setup = sp.bsr_matrix(A, blocksize=(3, 3)) if blocked else A
-            ml = pyamg.smoothed_aggregation_solver(
-                A_setup, B=B, strength=_to_tuple(settings.strength), aggregate=_to_tuple(settings.aggregate),
-                smooth=_to_tuple(settings.smooth), presmoother=_to_tuple(settings.presmoother),
-                postsmoother=_to_tuple(settings.postsmoother), max_levels=settings.max_levels,
-                improve_candidates=_to_candidates(settings.improve_candidates),
-                max_coarse=settings.max_coarse, coarse_solver=settings.coarse_solver)
-            if blocked:
-                from pyamg.relaxation.smoothing import change_smoothers
-
-                del A_setup
-                ml.levels[0].A = A
-                change_smoothers(ml, _to_tuple(settings.presmoother), _to_tuple(settings.postsmoother))
+            ml = amg_hierarchy(A, B, settings, blocked)
             times["amg_setup"] = time.perf_counter() - t
             info.amg_levels = len(ml.levels)
             info.amg_operator_complexity = float(ml.operator_complexity())
@@ -262,10 +275,10 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
             d = A.diagonal()
             Mop = sp.diags(1.0 / d)
         t = time.perf_counter()
-        x, iters = _cg(A, b, x0, settings.tol * bnorm, settings.maxiter, Mop)
+        x, iters = pcg(A, b, x0, settings.tol * bnorm, settings.maxiter, Mop)
         # the recursive residual can drift from the true one; continue from x if needed
         while iters < settings.maxiter and np.linalg.norm(b - A @ x) > settings.tol * bnorm:
-            x, more = _cg(A, b, x, settings.tol * bnorm, settings.maxiter - iters, Mop)
+            x, more = pcg(A, b, x, settings.tol * bnorm, settings.maxiter - iters, Mop)
             iters += max(more, 1)
         times["solve"] = time.perf_counter() - t
 

@@ -1,0 +1,173 @@
+"""Compressible neo-Hookean P1 tetrahedra: energy, internal force and consistent tangent, vectorized.
+
+Strain energy per reference volume (DESIGN.md, ``mesh/displacement`` attr ``model``):
+W(F) = mu/2 (I1 - 3) - mu ln J + lam/2 (ln J)^2, F = I + grad u, J = det F, I1 = tr(F^T F),
+with mu, lam the Lame parameters of the linear model, so the two agree at small strain.
+First Piola stress P = mu (F - F^-T) + lam ln J F^-T; the internal force of node i of a tet is
+V0 P g_i (reference volume, reference barycentric gradients g_i).
+
+The consistent tangent dP/dF contracted with the gradients is
+K[(i,a),(j,b)] = V0 [mu delta_ab g_i.g_j + lam h_i[a] h_j[b] + (mu - lam ln J) h_j[a] h_i[b]],
+h_i = F^-T g_i, the same structure as the linear stiffness (h = g, ln J = 0), so it is assembled
+by the same kernel (solver.fem.assemble_blocks). Units: mm, kPa, mN, as solver.fem.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from solver.fem import SparsityPattern, _per_element, assemble_blocks, face_area_normals, sparsity_pattern
+from solver.p1 import BLOCK, _gradients_soa
+
+log = logging.getLogger(__name__)
+
+
+class FoldedFieldError(ValueError):
+    """A displacement field folds the mesh (det F <= 0 in some element); it is never truth."""
+
+
+@dataclass
+class State:
+    """Kinematics of every element at one displacement: F (3, 3, M), J, ln J (M,), H = F^-T G (3, 4, M)."""
+    F: np.ndarray
+    J: np.ndarray
+    lnJ: np.ndarray
+    H: np.ndarray
+
+    @property
+    def valid(self) -> bool:
+        return bool(np.all(self.J > 0))
+
+
+def _cofactor(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cofactor matrix C (3, 3, m) (so F^-T = C / J) and det F (m,), for F (3, 3, m)."""
+    C = np.empty_like(F)
+    for a in range(3):
+        a1, a2 = (a + 1) % 3, (a + 2) % 3
+        for b in range(3):
+            b1, b2 = (b + 1) % 3, (b + 2) % 3
+            C[a, b] = F[a1, b1] * F[a2, b2] - F[a1, b2] * F[a2, b1]
+    return C, np.einsum("am,am->m", F[0], C[0])
+
+
+class NeoHookean:
+    """Neo-Hookean P1 operator on a fixed reference mesh.
+
+    ``nodes`` (N, 3) mm, ``tets`` (M, 4), ``lam``/``mu`` kPa (scalars or per element). The
+    reference gradients, volumes and sparsity pattern are computed once.
+    """
+
+    def __init__(self, nodes, tets, lam, mu, pattern: SparsityPattern | None = None):
+        self.nodes = np.asarray(nodes, dtype=np.float64)
+        self.tets = np.asarray(tets)
+        M = len(self.tets)
+        self.lam = _per_element(lam, M, "lam")
+        self.mu = _per_element(mu, M, "mu")
+        self.G, vol = _gradients_soa(self.nodes, self.tets)
+        self.V = np.abs(vol)
+        self.tT = np.asarray(self.tets, dtype=np.int64).T
+        self.pattern = pattern if pattern is not None else sparsity_pattern(self.tets, len(self.nodes))
+
+    @property
+    def n_dof(self) -> int:
+        return 3 * len(self.nodes)
+
+    def state(self, u) -> State:
+        """Element kinematics at nodal displacement u ((N, 3) or (3N,), mm); blockwise."""
+        uT = np.ascontiguousarray(np.asarray(u, dtype=np.float64).reshape(-1, 3).T)
+        M = self.tT.shape[1]
+        F = np.empty((3, 3, M))
+        J = np.empty(M)
+        H = np.empty((3, 4, M))
+        with np.errstate(all="ignore"):
+            for s in range(0, M, BLOCK):
+                sl = slice(s, min(s + BLOCK, M))
+                g = self.G[:, :, sl]
+                Fb = np.einsum("aim,bim->abm", uT[:, self.tT[:, sl]], g)
+                for a in range(3):
+                    Fb[a, a] += 1.0
+                C, det = _cofactor(Fb)
+                F[:, :, sl], J[sl] = Fb, det
+                H[:, :, sl] = np.einsum("acm,cim->aim", C, g) / det
+            lnJ = np.log(J)
+        return State(F=F, J=J, lnJ=lnJ, H=H)
+
+    def energy(self, st: State) -> float:
+        """Stored energy sum V0 W(F) (mJ = mN mm); inf when an element is folded."""
+        if not st.valid:
+            return float("inf")
+        I1 = np.einsum("abm,abm->m", st.F, st.F)
+        W = 0.5 * self.mu * (I1 - 3.0) - self.mu * st.lnJ + 0.5 * self.lam * st.lnJ ** 2
+        return float(self.V @ W)
+
+    def internal_force(self, st: State) -> np.ndarray:
+        """Nodal internal force (3N,) mN: sum over tets of V0 P g_i, P = mu F + (lam ln J - mu) F^-T."""
+        N = len(self.nodes)
+        c = (self.lam * st.lnJ - self.mu) * self.V
+        mv = self.mu * self.V
+        out = np.empty((N, 3))
+        idx = self.tT.ravel()
+        for a in range(3):
+            # P g_i = mu F g_i + (lam lnJ - mu) F^-T g_i, and F^-T g_i = h_i
+            r = mv * np.einsum("bm,bim->im", st.F[a], self.G) + c * st.H[a]
+            out[:, a] = np.bincount(idx, weights=r.ravel(), minlength=N)
+        return out.ravel()
+
+    def tangent(self, st: State) -> sp.csr_matrix:
+        """Consistent tangent d(internal force)/du (3N, 3N), symmetric."""
+        return assemble_blocks(self.pattern, self.G, st.H, self.lam * self.V,
+                               (self.mu - self.lam * st.lnJ) * self.V, self.mu * self.V)
+
+
+def follower_pressure(nodes, u, faces, pressure_kPa) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Pressure on the deformed triangles x = X + u: nodal force (3N,) mN and its symmetrized stiffness.
+
+    Each vertex of a face takes -p a / 3 with a = 0.5 (x1 - x0) x (x2 - x0) the deformed area
+    normal (orientation as solver.fem.pressure_load). The returned matrix is the symmetric part of
+    -d f / d u, the load stiffness to add to the tangent; over a closed cavity (or one closed by
+    symmetry planes) the antisymmetric parts cancel, so Newton stays quadratic.
+    """
+    x = np.asarray(nodes, dtype=np.float64) + np.asarray(u, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(faces, dtype=np.int64)
+    N = len(x)
+    p = float(pressure_kPa)
+    an = face_area_normals(x, faces)
+    f = np.zeros((N, 3))
+    for k in range(3):
+        np.add.at(f, faces[:, k], -p * an / 3.0)
+    # d a / d x_k = 0.5 skew(x_{k+2} - x_{k+1})... a = 0.5 (x0 x x1 + x1 x x2 + x2 x x0)
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        e = 0.5 * (x[faces[:, (k + 2) % 3]] - x[faces[:, (k + 1) % 3]])  # d a / d x_k = skew(e)
+        S = np.zeros((len(faces), 3, 3))
+        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -e[:, 2], e[:, 1], -e[:, 0]
+        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = e[:, 2], -e[:, 1], e[:, 0]
+        blk = (p / 3.0) * S                    # -d f_vertex / d x_k, the same for every vertex
+        for v in range(3):
+            r = 3 * faces[:, v, None, None] + np.arange(3)[None, :, None]
+            c = 3 * faces[:, k, None, None] + np.arange(3)[None, None, :]
+            rows.append(np.broadcast_to(r, blk.shape).ravel())
+            cols.append(np.broadcast_to(c, blk.shape).ravel())
+            vals.append(blk.ravel())
+    Kp = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * N, 3 * N))
+    return f.ravel(), ((Kp + Kp.T) * 0.5).tocsr()
+
+
+def det_f(nodes, tets, u) -> np.ndarray:
+    """det F per element (M,) of the P1 field u (N, 3) on the reference mesh."""
+    from solver.meshcheck import min_jacobian
+    return min_jacobian(nodes, tets, u)
+
+
+def require_unfolded(nodes, tets, u, what: str = "displacement field") -> float:
+    """Raise FoldedFieldError when any element has det F <= 0; return min det F otherwise."""
+    J = det_f(nodes, tets, u)
+    bad = int(np.count_nonzero(~(J > 0)))
+    if bad:
+        raise FoldedFieldError(
+            f"the {what} folds the mesh: {bad} of {len(J)} elements have det F <= 0 (min {np.nanmin(J):.3f}); "
+            "a folded field is never written as truth. Lower the load, or solve it with the neo-Hookean model.")
+    return float(J.min())

@@ -1,0 +1,236 @@
+"""Newton's method with load stepping for the neo-Hookean P1 problem (solver.hyperelastic).
+
+The load parameter t runs from 0 to 1; at t the Dirichlet values are t g and a pressure is t p
+(a follower load on the deformed surface). The first predictor is the linear solution, the exact
+tangent of the path at t = 0; later ones extrapolate the last two converged states. Each Newton
+correction solves the condensed tangent by CG preconditioned with pyamg smoothed aggregation
+(rigid-body modes); the hierarchy of an earlier tangent is reused until CG needs more than
+``rebuild_growth`` times the iterations it needed right after a setup. A backtracking line
+search keeps det F > 0 and decreases the residual. Load steps grow after quick convergence and
+halve on failure; below ``min_dt`` a NewtonError is raised.
+"""
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from solver.hyperelastic import NeoHookean, follower_pressure
+from solver.linsolve import (ConvergenceError, SolverSettings, _node_blocked, amg_hierarchy, pcg, preconditioner,
+                             rigid_body_modes, single_thread_blas)
+
+log = logging.getLogger(__name__)
+
+
+class NewtonSettings(BaseModel):
+    """Nonlinear solver settings, plain data recorded with each case."""
+    model_config = ConfigDict(extra="forbid")
+
+    rtol: float = 1e-9         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||)
+    max_iterations: int = 12   # Newton iterations per load step
+    first_dt: float = 1.0
+    min_dt: float = 1.0 / 64
+    max_steps: int = 64
+    line_search_halvings: int = 10
+    reuse_amg: bool = True
+    rebuild_growth: float = 1.5
+    eta_max: float = 1e-2      # inexact Newton: CG tolerance relative to ||R||, at most eta_max
+    linear: SolverSettings = Field(default_factory=SolverSettings)
+
+
+class NewtonError(RuntimeError):
+    """Newton's method did not converge at the smallest allowed load step."""
+
+    def __init__(self, message: str, info: dict):
+        super().__init__(message)
+        self.info = info
+
+
+class _Problem:
+    """Residual and tangent at load t with the free dofs condensed."""
+
+    def __init__(self, model: NeoHookean, fixed_dofs, fixed_vals, faces, pressure):
+        self.model = model
+        n = model.n_dof
+        self.fixed = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+        self.g = np.zeros(n)
+        self.g[self.fixed] = np.broadcast_to(np.asarray(fixed_vals, dtype=np.float64).ravel(), self.fixed.shape)
+        mask = np.ones(n, dtype=bool)
+        mask[self.fixed] = False
+        self.free = np.flatnonzero(mask)
+        self.faces, self.pressure = faces, float(pressure)
+
+    def residual(self, u, t, st):
+        """(R (3N,), reference scale) with R = f_int - f_ext; scale = ||reactions|| + ||f_ext||."""
+        fi = self.model.internal_force(st)
+        fe, Kp = (follower_pressure(self.model.nodes, u, self.faces, t * self.pressure)
+                  if self.faces is not None else (None, None))
+        R = fi - fe if fe is not None else fi
+        scale = np.linalg.norm(fi[self.fixed]) + (np.linalg.norm(fe) if fe is not None else 0.0)
+        return R, scale, Kp
+
+    def condensed_tangent(self, st, Kp):
+        K = self.model.tangent(st)
+        if Kp is not None:
+            K = K + Kp
+        return K[self.free][:, self.free].tocsr()
+
+
+class _Amg:
+    """An AMG hierarchy kept across Newton steps; rebuilt when CG slows down."""
+
+    def __init__(self, prob: _Problem, s: NewtonSettings):
+        self.s, self.ml, self.base_iters, self.stale = s, None, None, False
+        self.B = rigid_body_modes(prob.model.nodes)[prob.free] if s.linear.use_rigid_body_modes else None
+        self.blocked = _node_blocked(prob.free)
+        self.setups, self.reuses, self.setup_s, self.solve_s, self.iterations = 0, 0, 0.0, 0.0, 0
+
+    def _setup(self, A):
+        t = time.perf_counter()
+        self.ml = amg_hierarchy(A, self.B, self.s.linear, self.blocked)
+        self.setup_s += time.perf_counter() - t
+        self.setups += 1
+
+    def _cg(self, A, b, tol_abs):
+        t = time.perf_counter()
+        x, it = pcg(A, b, np.zeros_like(b), tol_abs, self.s.linear.maxiter, preconditioner(self.ml, self.s.linear))
+        self.solve_s += time.perf_counter() - t
+        self.iterations += it
+        return x, it, bool(np.linalg.norm(b - A @ x) <= tol_abs * (1 + 1e-9))
+
+    def solve(self, A, b, tol_abs):
+        """CG on A x = b to ||b - A x|| <= tol_abs; the hierarchy is rebuilt when stale or failing."""
+        fresh = self.ml is None or not self.s.reuse_amg or self.stale
+        if fresh:
+            self._setup(A)
+        x, it, ok = self._cg(A, b, tol_abs)
+        if not ok and not fresh:
+            self._setup(A)
+            fresh = True
+            x, it, ok = self._cg(A, b, tol_abs)
+        if not ok:
+            raise ConvergenceError(f"CG on the tangent did not reach {tol_abs:.2e} in {self.s.linear.maxiter} "
+                                   "iterations (tangent not positive definite?)", None)
+        if fresh:
+            self.base_iters, self.stale = max(it, 1), False
+        else:
+            self.reuses += 1
+            self.stale = it > self.s.rebuild_growth * self.base_iters
+        return x, it
+
+
+def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces=None, pressure: float = 0.0,
+                      settings: NewtonSettings | None = None) -> tuple[np.ndarray, dict]:
+    """Equilibrium displacement u (N, 3) mm of the neo-Hookean problem at full load, and a report.
+
+    ``fixed_dofs``/``fixed_vals``: Dirichlet dofs (3 node + comp) and their full-load values (mm);
+    ``u_linear`` (N, 3): the linear solution at full load (the first predictor); ``faces`` (F, 3)
+    with ``pressure`` (kPa): a follower pressure (orientation as solver.fem.pressure_load).
+    Raises NewtonError when a load step below ``settings.min_dt`` still fails.
+    """
+    with single_thread_blas():
+        return _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, settings or NewtonSettings())
+
+
+def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSettings):
+    t0 = time.perf_counter()
+    prob = _Problem(model, fixed_dofs, fixed_vals, faces, pressure)
+    amg = _Amg(prob, s)
+    ulin = np.asarray(u_linear, dtype=np.float64).ravel()
+    hist = [(0.0, np.zeros(model.n_dof))]
+    t, dt, steps, failures = 0.0, min(s.first_dt, 1.0), [], 0
+    times = {"state": 0.0, "residual": 0.0, "tangent": 0.0}
+    while t < 1.0 - 1e-12:
+        if len(steps) + failures >= s.max_steps:
+            break
+        t_new = min(1.0, t + dt)
+        u = _predict(hist, t_new, ulin)
+        u[prob.fixed] = t_new * prob.g[prob.fixed]
+        ok, u, rec = _newton_step(prob, amg, u, t_new, s, times)
+        rec.update(t=t_new, dt=t_new - t)
+        if ok:
+            hist = [hist[-1], (t_new, u)]
+            t = t_new
+            steps.append(rec)
+            dt = min(2.0 * dt, 1.0) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
+        else:
+            failures += 1
+            log.info("load step to t=%.4f failed (%s); halving", t_new, rec.get("failure"))
+            dt *= 0.5
+            if dt < s.min_dt:
+                break
+    info = {"model": "neo-hookean", "load_steps": len(steps), "failed_steps": failures, "steps": steps,
+            "newton_iterations": int(sum(r["newton_iterations"] for r in steps)),
+            "cg_iterations": int(amg.iterations), "amg_setups": amg.setups, "amg_reuses": amg.reuses,
+            "times": {**times, "amg_setup": amg.setup_s, "cg": amg.solve_s, "total": time.perf_counter() - t0},
+            "settings": s.model_dump(mode="json"), "n_free": int(len(prob.free)),
+            "pressure_load": "follower, on the deformed surface" if faces is not None else None}
+    if t < 1.0 - 1e-12:
+        info["reached_t"] = t
+        raise NewtonError(f"Newton did not converge: reached load {t:.4f} of 1 after {len(steps)} steps and "
+                          f"{failures} failed ones (min_dt {s.min_dt}, max_steps {s.max_steps})", info)
+    info["relative_residual"] = steps[-1]["relative_residual"] if steps else 0.0
+    info["min_det_F"] = float(model.state(hist[-1][1]).J.min())
+    return hist[-1][1].reshape(-1, 3), info
+
+
+def _predict(hist, t_new, ulin):
+    """Linear solution as the tangent at t = 0, then secant extrapolation of the last two states."""
+    t2, u2 = hist[-1]
+    if len(hist) == 1:
+        return u2 + (t_new - t2) * ulin
+    t1, u1 = hist[-2]
+    return u2 + (t_new - t2) / (t2 - t1) * (u2 - u1)
+
+
+def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times):
+    """Newton iterations at load t from the predictor u; returns (converged, u, record)."""
+    rec = {"newton_iterations": 0, "residuals": [], "line_search": []}
+    st = _timed(times, "state", prob.model.state, u)
+    if not st.valid:
+        rec["failure"] = "predictor folds the mesh"
+        return False, u, rec
+    R, scale, Kp = _timed(times, "residual", prob.residual, u, t, st)
+    for it in range(s.max_iterations + 1):
+        rn = float(np.linalg.norm(R[prob.free]))
+        rel = rn / scale if scale > 0 else rn
+        rec["residuals"].append(rel)
+        if rn <= s.rtol * scale or rn == 0.0:
+            rec["relative_residual"] = rel
+            return True, u, rec
+        if it == s.max_iterations:
+            break
+        A = _timed(times, "tangent", prob.condensed_tangent, st, Kp)
+        eta = min(s.eta_max, max(rel, 1e-12))
+        try:
+            du = amg.solve(A, -R[prob.free], max(eta * rn, 0.1 * s.rtol * scale))[0]
+        except ConvergenceError as exc:
+            rec["failure"] = str(exc)
+            return False, u, rec
+        rec["newton_iterations"] += 1
+        alpha = 1.0
+        for _ in range(s.line_search_halvings + 1):
+            ut = u.copy()
+            ut[prob.free] += alpha * du
+            stt = _timed(times, "state", prob.model.state, ut)
+            if stt.valid:
+                Rt, sct, Kpt = _timed(times, "residual", prob.residual, ut, t, stt)
+                if np.linalg.norm(Rt[prob.free]) <= (1.0 - 1e-4 * alpha) * rn:
+                    break
+            alpha *= 0.5
+        else:
+            rec["failure"] = "line search found no decrease"
+            return False, u, rec
+        rec["line_search"].append(alpha)
+        u, st, R, scale, Kp = ut, stt, Rt, sct, Kpt
+    rec["failure"] = f"no convergence in {s.max_iterations} iterations"
+    return False, u, rec
+
+
+def _timed(times, key, fn, *args):
+    t = time.perf_counter()
+    out = fn(*args)
+    times[key] += time.perf_counter() - t
+    return out
