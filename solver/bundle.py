@@ -49,6 +49,7 @@ class CaseBundle:
     mesh_constrained: np.ndarray | None = None
     mesh_loaded: np.ndarray | None = None
     material_table: dict = field(default_factory=dict)  # {id: {"name", "E_kPa", "nu"}}
+    mesh_model: str = "linear"  # mesh/displacement attr model: "linear" | "neo-hookean"
 
     def validate(self) -> None:
         s = self.grid.shape
@@ -63,6 +64,11 @@ class CaseBundle:
                 raise BundleError(f"{name} has shape {None if arr is None else arr.shape}, expected {shape}")
         if self.mesh_tets is not None and self.mesh_tets.ndim == 2 and self.mesh_tets.shape[1] not in (4, 10):
             raise BundleError("mesh/tets must be (M, 4) for P1 or (M, 10) for P2")
+        if self.mesh_displacement is not None and self.mesh_tets is not None and self.mesh_tets.shape[1] == 4:
+            from .hyperelastic import require_unfolded  # a folded field is never written as truth
+            require_unfolded(self.mesh_nodes, self.mesh_tets, self.mesh_displacement, "mesh/displacement")
+        if self.mesh_model not in ("linear", "neo-hookean"):
+            raise BundleError(f"mesh/displacement model must be 'linear' or 'neo-hookean', got {self.mesh_model!r}")
 
 
 def write_bundle(path: str | os.PathLike, case: CaseBundle) -> Path:
@@ -105,7 +111,8 @@ def write_bundle(path: str | os.PathLike, case: CaseBundle) -> Path:
                 m.create_dataset("tets", data=np.asarray(case.mesh_tets, dtype=np.int32), **comp)
                 mat = m.create_dataset("material", data=np.asarray(case.mesh_material, dtype=np.uint8), **comp)
                 mat.attrs["table"] = json.dumps({str(k): v for k, v in case.material_table.items()})
-                m.create_dataset("displacement", data=np.asarray(case.mesh_displacement, dtype=np.float64), **comp)
+                ds = m.create_dataset("displacement", data=np.asarray(case.mesh_displacement, dtype=np.float64), **comp)
+                ds.attrs["model"] = case.mesh_model
                 m.create_dataset("constrained", data=np.asarray(
                     case.mesh_constrained if case.mesh_constrained is not None else [], dtype=np.int32))
                 m.create_dataset("loaded", data=np.asarray(
@@ -216,6 +223,7 @@ class BundleReader:
             mesh_displacement=a("mesh/displacement") if mesh else None,
             mesh_constrained=a("mesh/constrained") if mesh else None,
             mesh_loaded=a("mesh/loaded") if mesh else None, material_table=self.material_table,
+            mesh_model=str(self._f["mesh/displacement"].attrs.get("model", "linear")) if mesh else "linear",
         )
 
 

@@ -15,6 +15,7 @@ import logging
 import time
 
 import numpy as np
+import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict, Field
 
 from solver.hyperelastic import NeoHookean, follower_pressure
@@ -28,7 +29,8 @@ class NewtonSettings(BaseModel):
     """Nonlinear solver settings, plain data recorded with each case."""
     model_config = ConfigDict(extra="forbid")
 
-    rtol: float = 1e-9         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||)
+    rtol: float = 1e-9         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||), at full load
+    step_rtol: float = 1e-5    # the same at intermediate load steps (path points only)
     max_iterations: int = 12   # Newton iterations per load step
     first_dt: float = 1.0
     min_dt: float = 1.0 / 64
@@ -61,6 +63,7 @@ class _Problem:
         mask[self.fixed] = False
         self.free = np.flatnonzero(mask)
         self.faces, self.pressure = faces, float(pressure)
+        self._gather, self._nnz = None, -1
 
     def residual(self, u, t, st):
         """(R (3N,), reference scale) with R = f_int - f_ext; scale = ||reactions|| + ||f_ext||."""
@@ -72,10 +75,17 @@ class _Problem:
         return R, scale, Kp
 
     def condensed_tangent(self, st, Kp):
+        """Tangent restricted to the free dofs; the gather indices into K.data are found once."""
         K = self.model.tangent(st)
         if Kp is not None:
-            K = K + Kp
-        return K[self.free][:, self.free].tocsr()
+            return (K + Kp)[self.free][:, self.free].tocsr()
+        if self._gather is None or K.nnz != self._nnz:
+            marker = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=np.float64), K.indices, K.indptr), shape=K.shape)
+            sub = marker[self.free][:, self.free].tocsr()
+            self._gather, self._nnz = (sub.data.astype(np.int64) - 1, sub.indices, sub.indptr), K.nnz
+        idx, indices, indptr = self._gather
+        n = len(self.free)
+        return sp.csr_matrix((K.data[idx], indices, indptr), shape=(n, n))
 
 
 class _Amg:
@@ -148,7 +158,7 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
         t_new = min(1.0, t + dt)
         u = _predict(hist, t_new, ulin)
         u[prob.fixed] = t_new * prob.g[prob.fixed]
-        ok, u, rec = _newton_step(prob, amg, u, t_new, s, times)
+        ok, u, rec = _newton_step(prob, amg, u, t_new, s, times, s.rtol if t_new >= 1.0 else s.step_rtol)
         rec.update(t=t_new, dt=t_new - t)
         if ok:
             hist = [hist[-1], (t_new, u)]
@@ -185,7 +195,7 @@ def _predict(hist, t_new, ulin):
     return u2 + (t_new - t2) / (t2 - t1) * (u2 - u1)
 
 
-def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times):
+def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol: float):
     """Newton iterations at load t from the predictor u; returns (converged, u, record)."""
     rec = {"newton_iterations": 0, "residuals": [], "line_search": []}
     st = _timed(times, "state", prob.model.state, u)
@@ -197,7 +207,7 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times):
         rn = float(np.linalg.norm(R[prob.free]))
         rel = rn / scale if scale > 0 else rn
         rec["residuals"].append(rel)
-        if rn <= s.rtol * scale or rn == 0.0:
+        if rn <= rtol * scale or rn == 0.0:
             rec["relative_residual"] = rel
             return True, u, rec
         if it == s.max_iterations:
@@ -205,7 +215,7 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times):
         A = _timed(times, "tangent", prob.condensed_tangent, st, Kp)
         eta = min(s.eta_max, max(rel, 1e-12))
         try:
-            du = amg.solve(A, -R[prob.free], max(eta * rn, 0.1 * s.rtol * scale))[0]
+            du = amg.solve(A, -R[prob.free], max(eta * rn, 0.1 * rtol * scale))[0]
         except ConvergenceError as exc:
             rec["failure"] = str(exc)
             return False, u, rec

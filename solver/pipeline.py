@@ -338,6 +338,9 @@ def simulate(scene, progress: bool = True):
     stage("mesh+solve")
     t0 = time.perf_counter()
     sol, level_report = solve_with_level_selection(scene, anat, progress=bar)
+    # model switch (solver/modelswitch.py): neo-Hookean where the linear strain is not small; refuses folds
+    from .modelswitch import apply_model
+    sol, model_stats = apply_model(sol, *lame_per_element(sol.mesh, scene.materials), scene.solver_settings())
     timings["mesh_and_solve"] = time.perf_counter() - t0
     timings["chosen_level"] = sol.timings
     bar.update()
@@ -375,6 +378,7 @@ def simulate(scene, progress: bool = True):
     bar.close()
 
     stats = case_stats(sol, anat, dice, level_report, scene.materials)
+    stats.update(model_stats)
     stats["truth_self_score"] = self_score
     stats["truth_field_timings"] = tf.timings
     timings["total"] = time.perf_counter() - t_all
@@ -388,7 +392,8 @@ def simulate(scene, progress: bool = True):
         forward=fwd32, inverse=inv32, valid=valid, scene=scene.resolved(), stats=stats,
         solver_version=__version__, mesh_nodes=sol.mesh.nodes, mesh_tets=sol.mesh.tets,
         mesh_material=sol.mesh.material, mesh_displacement=sol.u,
-        mesh_constrained=sol.bc.fixed_nodes, mesh_loaded=sol.bc.loaded_nodes, material_table=mat_table)
+        mesh_constrained=sol.bc.fixed_nodes, mesh_loaded=sol.bc.loaded_nodes, material_table=mat_table,
+        mesh_model=model_stats["model"])
     return case, sol, anat
 
 

@@ -102,3 +102,62 @@ def l2_error(nodes: np.ndarray, tets: np.ndarray, u_h: np.ndarray, exact) -> tup
     err = np.sqrt(np.sum(w * np.sum((uh - ue) ** 2, axis=-1)))
     ref = np.sqrt(np.sum(w * np.sum(ue ** 2, axis=-1)))
     return float(err), float(ref)
+
+
+@dataclass(frozen=True)
+class NeoHookeanSphere:
+    """The same shell, compressible neo-Hookean (solver.hyperelastic), under a follower pressure p
+    on the deformed inner surface. Radial reference solution by scipy's ``solve_bvp``."""
+    a: float = 10.0
+    b: float = 20.0
+    p: float = 2.0          # kPa: hoop stretch 1.26 at the inner wall, 60 % more than linear
+    E: float = 10.0         # kPa
+    nu: float = 0.3
+
+    def _lame(self):
+        lam = self.E * self.nu / ((1 + self.nu) * (1 - 2 * self.nu))
+        return lam, self.E / (2 * (1 + self.nu))
+
+    def radial_solution(self, n: int = 401, tol: float = 1e-10):
+        """Deformed radius r(R) on a < R < b as a callable of R (mm), from the radial equilibrium
+        dP_RR/dR + 2 (P_RR - P_TT) / R = 0, P_RR(a) = -p (r(a)/a)^2 (pressure on the deformed
+        area), P_RR(b) = 0, with P_RR = mu l_r + (lam ln J - mu) / l_r, P_TT likewise with l_t,
+        l_r = r', l_t = r / R, J = l_r l_t^2."""
+        from scipy.integrate import solve_bvp
+
+        lam, mu = self._lame()
+
+        def stresses(R, r, dr):
+            lt = r / R
+            lnJ = np.log(dr) + 2 * np.log(lt)
+            return mu * dr + (lam * lnJ - mu) / dr, mu * lt + (lam * lnJ - mu) / lt, lnJ, lt
+
+        def ode(R, y):
+            r, dr = y
+            Prr, Ptt, lnJ, lt = stresses(R, r, dr)
+            dP_dlr = mu + (lam * (1 - lnJ) + mu) / dr ** 2
+            dP_dlt = 2 * lam / (dr * lt)
+            ddr = (-2 * (Prr - Ptt) / R - dP_dlt * (dr / R - r / R ** 2)) / dP_dlr
+            return np.vstack([dr, ddr])
+
+        def bc(ya, yb):
+            return np.array([stresses(self.a, ya[0], ya[1])[0] + self.p * (ya[0] / self.a) ** 2,
+                             stresses(self.b, yb[0], yb[1])[0]])
+
+        R = np.linspace(self.a, self.b, n)
+        lin = LameSphere(self.a, self.b, self.p, self.E, self.nu)
+        y0 = np.vstack([R + lin.radial_displacement(R), 1 + np.gradient(lin.radial_displacement(R), R)])
+        res = solve_bvp(ode, bc, R, y0, tol=tol, max_nodes=100000)
+        if not res.success:
+            raise RuntimeError(f"solve_bvp did not converge: {res.message}")
+        return res.sol
+
+    def displacement_function(self):
+        """u(x) (..., 3) for reference points x (..., 3): (r(R) - R) x / R."""
+        sol = self.radial_solution()
+
+        def u(x):
+            R = np.linalg.norm(x, axis=-1, keepdims=True)
+            r = sol(R.ravel())[0].reshape(R.shape)
+            return (r - R) * x / R
+        return u

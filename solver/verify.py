@@ -8,7 +8,8 @@ Checks (each reports name, passed, figures):
    case nu = 0.49 are reported.
 2. ``patch_test``: a random linear field prescribed on the boundary of a jittered mesh is
    reproduced at interior nodes to round-off, and K times each rigid-body mode vanishes.
-3./4. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
+3.-5. ``nh_patch_test``, ``nh_sphere``, ``nh_small_load``: the neo-Hookean model (solver/nhverify.py).
+6./7. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
    that module exists; otherwise they are reported as not available and count as failed.
 """
 from __future__ import annotations
@@ -203,8 +204,21 @@ def experiment_checks(quick: bool, pelvis_plot: str | None = None) -> list[Check
     return out
 
 
+def nonlinear_checks(quick: bool) -> list[Check]:
+    """The neo-Hookean verification (solver.nhverify); each figure is named in its check."""
+    from solver import nhverify
+
+    out = []
+    for name, fn in (("nh_patch_test", nhverify.patch), ("nh_sphere", lambda: nhverify.sphere(quick)),
+                     ("nh_small_load", nhverify.small_load)):
+        t = time.perf_counter()
+        res = fn()
+        out.append(Check(name, bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t}))
+    return out
+
+
 def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = None) -> list[Check]:
-    checks = [lame_check(quick), patch_check()]
+    checks = [lame_check(quick), patch_check()] + nonlinear_checks(quick)
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
     return checks
@@ -256,6 +270,13 @@ def _summary_line(c: Check) -> str:
                 f"{f['nu_0.49_locking']['p2_reference'][-1]['dof']} DOF")
     if c.name == "patch_test":
         return f"interior error {f['max_rel_error_interior']:.1e} (rel), K*RBM {f['K_rigid_modes_rel']:.1e}"
+    if c.name == "nh_patch_test":
+        return f"homogeneous F (det {f['det_F0']:.2f}) interior error {f['max_rel_error_interior']:.1e} (rel)"
+    if c.name == "nh_sphere":
+        return (f"follower pressure {f['pressure_kPa']} kPa, hoop stretch {f['inner_hoop_stretch']:.3f}: "
+                f"L2 {100 * f['finest_l2_rel']:.3f} % at {f['finest_dof']} DOF, rate {f['rate']:.2f}")
+    if c.name == "nh_small_load":
+        return f"|u_nh - u_lin| ~ s^{f['rate']:.3f} over s = {[r['scale'] for r in f['levels']]}"
     if f.get("status") in ("not available", "error"):
         return f"{f['status']}: {f.get('reason') or f.get('error')}"
     return ", ".join(f"{k}={v}" for k, v in f.items() if isinstance(v, (int, float, str)))[:300]

@@ -30,7 +30,7 @@ def affine_case(case_id="affine-1", A=None, t=None):
                       reference_labels=labels, deformed_image=np.zeros(grid.shape, np.float32),
                       deformed_labels=deformed_labels, forward=u.astype(np.float32), inverse=w.astype(np.float32),
                       valid=valid, scene={"name": "affine"}, stats={"dof": 3}, solver_version="test",
-                      mesh_nodes=np.zeros((4, 3)), mesh_tets=np.array([[0, 1, 2, 3]]), mesh_material=np.array([1]),
+                      mesh_nodes=np.vstack([np.zeros(3), np.eye(3)]), mesh_tets=np.array([[0, 1, 2, 3]]), mesh_material=np.array([1]),
                       mesh_displacement=np.zeros((4, 3)), mesh_constrained=np.array([0]), mesh_loaded=np.array([], int),
                       material_table={"1": {"name": "soft_tissue", "E_kPa": 1.0, "nu": 0.35}})
 

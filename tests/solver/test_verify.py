@@ -90,7 +90,8 @@ def test_verify_command_json_quick(capsys, tmp_path):
     out = capsys.readouterr().out
     obj = json.loads(out)          # exactly one JSON object on stdout
     assert out.count("\n") == 1
-    assert {c["name"] for c in obj["checks"]} == {"lame_sphere", "patch_test"}
+    assert {c["name"] for c in obj["checks"]} == {"lame_sphere", "patch_test", "nh_patch_test", "nh_sphere",
+                                                  "nh_small_load"}
     assert all({"name", "passed", "figures"} <= set(c) for c in obj["checks"])
     assert rc == (0 if obj["passed"] else 1)
     assert obj["passed"]
@@ -119,3 +120,33 @@ def test_p2_reference_relieves_locking_at_nu_049():
     p2 = [verify.lame_level_p2(n, s)["l2_rel"] for n in (6, 8)]
     assert p2[1] < p2[0]
     assert all(b < 0.5 * a for a, b in zip(p1, p2))   # P1 locks; P2 on the same mesh does far better
+
+
+def test_neo_hookean_sphere_converges_to_the_bvp_reference_at_rate_two():
+    from solver import nhverify
+    res = nhverify.sphere(quick=True)
+    errs = [r["l2_rel"] for r in res["levels"]]
+    assert res["passed"] and all(b < a for a, b in zip(errs, errs[1:]))
+    assert 1.8 <= res["rate"] <= 2.6
+    assert res["inner_hoop_stretch"] > 1.2            # a large deformation, not the linear regime
+    # the reference differs from Lame's linear solution by far more than the FE error
+    lin = sphere.LameSphere(p=res["pressure_kPa"]).radial_displacement(10.0)
+    assert res["inner_radial_displacement_mm"] > 1.5 * lin
+
+
+def test_neo_hookean_bvp_reference_tends_to_lame_at_small_pressure():
+    r = np.array([10.0, 14.0, 20.0])
+    ratios = []
+    for p in (1e-2, 5e-3):
+        f = sphere.NeoHookeanSphere(p=p).radial_solution()
+        ratios.append((f(r)[0] - r) / sphere.LameSphere(p=p).radial_displacement(r) - 1.0)
+    assert np.all(np.abs(ratios[1]) < 5e-3)
+    assert np.allclose(ratios[1], 0.5 * ratios[0], rtol=0.05)   # the difference is first order in p
+
+
+def test_neo_hookean_patch_and_small_load_checks():
+    from solver import nhverify
+    p = nhverify.patch(seed=4)
+    assert p["passed"] and p["max_rel_error_interior"] <= 1e-10 and p["newton_iterations"] >= 2
+    s = nhverify.small_load()
+    assert s["passed"] and 1.8 <= s["rate"] <= 2.2

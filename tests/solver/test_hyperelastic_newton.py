@@ -1,0 +1,84 @@
+"""Newton with load stepping (solver/newton.py) and the model switch (solver/modelswitch.py)."""
+import numpy as np
+import pytest
+
+from solver import fem
+from solver.hyperelastic import FoldedFieldError, NeoHookean
+from solver.modelswitch import DETF_THRESHOLD, STRAIN_THRESHOLD, model_decision
+from solver.newton import NewtonError, NewtonSettings, solve_neo_hookean
+
+from .test_fem import jittered_box
+
+
+def _twist(p, angle, press):
+    """Bottom of the 10 mm box fixed; the top rotated by ``angle`` about its centre and pressed down."""
+    bot, top = np.flatnonzero(p[:, 2] < 1e-9), np.flatnonzero(p[:, 2] > 10 - 1e-9)
+    x = p[top] - [5.0, 5.0, 0.0]
+    c, s = np.cos(angle), np.sin(angle)
+    g = np.stack([c * x[:, 0] - s * x[:, 1] - x[:, 0], s * x[:, 0] + c * x[:, 1] - x[:, 1],
+                  np.full(len(top), -press)], axis=1)
+    nodes = np.concatenate([bot, top])
+    return (3 * nodes[:, None] + np.arange(3)).ravel(), np.concatenate([np.zeros((len(bot), 3)), g]).ravel()
+
+
+@pytest.fixture(scope="module")
+def twisted():
+    p, t = jittered_box(n=7)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    dofs, vals = _twist(p, 1.2, 4.0)
+    K = fem.assemble_elasticity(p, t, lam, mu)
+    u_lin, _ = fem.solve_elasticity(K, np.zeros(K.shape[0]), dofs, vals, nodes=p)
+    return p, t, lam, mu, dofs, vals, u_lin
+
+
+def test_newton_converges_quadratically_to_equilibrium(twisted):
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    u, info = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(rtol=1e-11))
+    st = nh.state(u)
+    assert st.J.min() > 0 and info["min_det_F"] == pytest.approx(st.J.min())
+    free = np.setdiff1d(np.arange(3 * len(p)), dofs)
+    f = nh.internal_force(st)
+    assert np.linalg.norm(f[free]) <= 1e-11 * np.linalg.norm(f[dofs])       # equilibrium, independently
+    assert np.allclose(u.ravel()[dofs], vals)
+    r = info["steps"][-1]["residuals"]
+    tail = [x for x in r if x < 1e-2]
+    assert any(b < 10 * a ** 1.7 for a, b in zip(tail, tail[1:]))           # the tangent is consistent
+    assert info["amg_reuses"] >= 1 and info["amg_setups"] < info["newton_iterations"]
+    assert np.abs(u - u_lin).max() > 0.3                                       # not the linear field
+
+
+def test_newton_failure_raises_with_report(twisted):
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    s = NewtonSettings(max_iterations=1, min_dt=0.25, rtol=1e-12, step_rtol=1e-12)
+    with pytest.raises(NewtonError, match="did not converge") as exc:
+        solve_neo_hookean(nh, dofs, vals, u_lin, settings=s)
+    assert exc.value.info["reached_t"] < 1.0 and exc.value.info["failed_steps"] >= 1
+
+
+def test_load_steps_halve_when_the_linear_predictor_folds():
+    """A 5 mm indentation of the 10 mm box's top with a lateral shear: the linear field folds."""
+    p, t = jittered_box(n=9)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    bot, top = np.flatnonzero(p[:, 2] < 1e-9), np.flatnonzero(p[:, 2] > 10 - 1e-9)
+    g = np.zeros((len(top), 3))
+    g[:, 2] = -5.0 * np.clip(1 - np.linalg.norm(p[top, :2] - 5, axis=1) / 3.5, 0, 1) ** 2
+    g[:, 0] = 0.3 * (p[top, 0] - 5)
+    nodes = np.concatenate([bot, top])
+    dofs, vals = (3 * nodes[:, None] + np.arange(3)).ravel(), np.concatenate([np.zeros((len(bot), 3)), g]).ravel()
+    K = fem.assemble_elasticity(p, t, lam, mu)
+    u_lin, _ = fem.solve_elasticity(K, np.zeros(K.shape[0]), dofs, vals, nodes=p)
+    assert fem.min_jacobian(p, t, u_lin).min() <= 0
+    u, info = solve_neo_hookean(NeoHookean(p, t, lam, mu), dofs, vals, u_lin)
+    assert info["failed_steps"] >= 1 and info["load_steps"] >= 2
+    assert fem.min_jacobian(p, t, u).min() > 0.1
+
+
+def test_model_decision_thresholds():
+    assert model_decision(0.5 * STRAIN_THRESHOLD, 0.9)[0] == "linear"
+    m, why = model_decision(1.5 * STRAIN_THRESHOLD, 0.9)
+    assert m == "neo-hookean" and "p99 principal strain" in why
+    m, why = model_decision(0.01, DETF_THRESHOLD)
+    assert m == "neo-hookean" and "det F" in why
+    assert model_decision(0.01, -0.3)[0] == "neo-hookean"
