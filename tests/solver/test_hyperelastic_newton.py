@@ -82,3 +82,56 @@ def test_model_decision_thresholds():
     m, why = model_decision(0.01, DETF_THRESHOLD)
     assert m == "neo-hookean" and "det F" in why
     assert model_decision(0.01, -0.3)[0] == "neo-hookean"
+
+
+def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
+    """pelvis-quick grid, one coarse level: x1 stays linear; x4 (whose linear field folds) is
+    solved neo-Hookean automatically, recorded in stats and in the mesh/displacement attr."""
+    import h5py
+
+    from solver.anatomy import build_anatomy
+    from solver.bundle import BundleReader
+    from solver.modelswitch import apply_model
+    from solver.pipeline import build_case, lame_per_element, solve_level
+    from solver.scene import GridSpec, MeshSettings, Scene
+
+    sc = Scene(case_id="nh-x4", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
+               mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
+               load={"kind": "surface", "scale": 4.0})
+    anat = build_anatomy(sc)
+    sol1 = solve_level(sc, anat, 1.0, load=sc.load.model_copy(update={"scale": 1.0}))
+    same, st1 = apply_model(sol1, *lame_per_element(sol1.mesh, sc.materials), sc.solver_settings())
+    assert st1["model"] == "linear" and same is sol1 and "<=" in st1["model_reason"]
+    path = build_case(sc, tmp_path, progress=False)
+    st = BundleReader(path).stats
+    assert st["model"] == "neo-hookean" and st["model_criteria"]["linear_min_det_F"] <= 0
+    assert st["min_det_jacobian"] > 0 and not st["folding"] and st["linear_field"]["n_folded"] > 0
+    assert st["nonlinear_solve"]["relative_residual"] <= 1e-9
+    assert st["prostate_mean_displacement_mm"] > st["linear_field"]["prostate_mean_displacement_mm"]
+    with h5py.File(path) as f:
+        assert f["mesh/displacement"].attrs["model"] == "neo-hookean"
+        nodes, tets, u = f["mesh/nodes"][()], f["mesh/tets"][()], f["mesh/displacement"][()]
+        mat = f["mesh/material"][()]
+    # equilibrium of the shipped field by the DESIGN.md force V0 P grad N_i, at free, unloaded nodes
+    lam, mu = lame_per_element(type("M", (), {"material": mat})(), sc.materials)
+    fint = NeoHookean(nodes, tets, lam, mu).internal_force(NeoHookean(nodes, tets, lam, mu).state(u)).reshape(-1, 3)
+    with h5py.File(path) as f:
+        fixed = f["mesh/constrained"][()]
+    free = np.setdiff1d(np.arange(len(nodes)), fixed)
+    assert np.linalg.norm(fint[free]) <= 1e-8 * np.linalg.norm(fint[fixed])
+
+
+def test_folded_field_is_never_written(tmp_path):
+    from dataclasses import replace
+
+    from solver.bundle import read_bundle, write_bundle
+
+    from .test_bundle_scoring import affine_case
+    case = affine_case()
+    fold = np.zeros((4, 3))
+    fold[1, 0] = -2.0                      # vertex 1 pushed through the opposite face: det F = -1
+    with pytest.raises(FoldedFieldError, match="never written as truth"):
+        write_bundle(tmp_path / "test" / "fold.h5", replace(case, mesh_displacement=fold))
+    assert not (tmp_path / "test" / "fold.h5").exists() and not list((tmp_path / "test").glob("*.tmp"))
+    ok = write_bundle(tmp_path / "test" / "ok.h5", replace(case, mesh_model="neo-hookean"))
+    assert read_bundle(ok).mesh_model == "neo-hookean"
