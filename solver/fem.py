@@ -157,13 +157,14 @@ def assemble_elasticity(nodes, tets, lam, mu, pattern: SparsityPattern | None = 
 
 
 def assemble_blocks(pattern: SparsityPattern, G: np.ndarray, H: np.ndarray, lv: np.ndarray,
-                    tv: np.ndarray, mv: np.ndarray) -> sp.csr_matrix:
+                    tv: np.ndarray, mv: np.ndarray | None) -> sp.csr_matrix:
     """Symmetric (3N, 3N) matrix of the P1 operator shared by linear and neo-Hookean elasticity.
 
     Element block K[(i,a),(j,b)] = lv H[a,i] H[b,j] + tv H[b,i] H[a,j] + delta_ab mv (g_i . g_j), with
     G, H (3, 4, M) (component, vertex, element) and per-element weights (M,). Linear elasticity is
     H = G, lv = lam V, tv = mv = mu V; the neo-Hookean tangent is H = F^-T G, lv = lam V,
-    tv = (mu - lam ln J) V, mv = mu V (solver.hyperelastic). Computed for the 6 upper components
+    tv = (mu - lam ln J) V, mv = mu V (solver.hyperelastic); ``mv=None`` leaves the last term out.
+    Every call gives the same CSR structure (full 3x3 blocks of the pattern). Computed for the 6 upper components
     (a <= b) over contiguous per-element vectors, summed into the precomputed block pattern; the
     lower components come from symmetry.
     """
@@ -176,9 +177,12 @@ def assemble_blocks(pattern: SparsityPattern, G: np.ndarray, H: np.ndarray, lv: 
             for s in range(0, M, BLOCK):   # element values, blockwise (cache-friendly)
                 sl = slice(s, min(s + BLOCK, M))
                 Ha, Hb = H[a][:, sl], H[b][:, sl]            # (4, m)
-                blk = (lv[sl] * Ha)[:, None, :] * Hb[None, :, :]   # (4 i, 4 j, m): pair 4 i + j
-                blk += (tv[sl] * Hb)[:, None, :] * Ha[None, :, :]
-                if a == b:
+                if a == b:   # the two outer products coincide
+                    blk = ((lv[sl] + tv[sl]) * Ha)[:, None, :] * Ha[None, :, :]
+                else:
+                    blk = (lv[sl] * Ha)[:, None, :] * Hb[None, :, :]   # (4 i, 4 j, m): pair 4 i + j
+                    blk += (tv[sl] * Hb)[:, None, :] * Ha[None, :, :]
+                if a == b and mv is not None:
                     g = G[:, :, sl]
                     blk += mv[sl] * np.einsum("kim,kjm->ijm", g, g)
                 c[:, sl] = blk.reshape(16, -1)

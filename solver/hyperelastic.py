@@ -70,6 +70,7 @@ class NeoHookean:
         self.V = np.abs(vol)
         self.tT = np.asarray(self.tets, dtype=np.int64).T
         self.pattern = pattern if pattern is not None else sparsity_pattern(self.tets, len(self.nodes))
+        self._K_mu = None
 
     @property
     def n_dof(self) -> int:
@@ -117,9 +118,16 @@ class NeoHookean:
         return out.ravel()
 
     def tangent(self, st: State) -> sp.csr_matrix:
-        """Consistent tangent d(internal force)/du (3N, 3N), symmetric."""
-        return assemble_blocks(self.pattern, self.G, st.H, self.lam * self.V,
-                               (self.mu - self.lam * st.lnJ) * self.V, self.mu * self.V)
+        """Consistent tangent d(internal force)/du (3N, 3N), symmetric.
+
+        The term mu V0 delta_ab g_i.g_j does not depend on u: it is assembled once and added to
+        the data of the u-dependent part (both share the pattern's CSR structure)."""
+        if self._K_mu is None:
+            z = np.zeros_like(self.V)
+            self._K_mu = assemble_blocks(self.pattern, self.G, self.G, z, z, self.mu * self.V)
+        K = assemble_blocks(self.pattern, self.G, st.H, self.lam * self.V, (self.mu - self.lam * st.lnJ) * self.V, None)
+        K.data += self._K_mu.data
+        return K
 
 
 def follower_pressure(nodes, u, faces, pressure_kPa) -> tuple[np.ndarray, sp.csr_matrix]:

@@ -30,7 +30,7 @@ class NewtonSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rtol: float = 1e-9         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||), at full load
-    step_rtol: float = 1e-5    # the same at intermediate load steps (path points only)
+    step_rtol: float = 1e-3    # the same at intermediate load steps (path points for the next predictor)
     max_iterations: int = 12   # Newton iterations per load step
     first_dt: float = 1.0
     min_dt: float = 1.0 / 64
