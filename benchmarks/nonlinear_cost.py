@@ -113,6 +113,7 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
                                           settings=NewtonSettings(linear=scene.solver_settings(), reuse_amg=False))
     steps = [{k: r[k] for k in ("t", "dt", "newton_iterations", "residuals", "line_search")} for r in info["steps"]]
     lin, nhb = _best(lin_runs), _best(nh_runs)
+    assembly = assembly_speed(nh, sol.u, lam, mu)
     return {
         "fine_voxels": h, "dof": int(3 * sol.mesh.n_nodes), "n_free": info["n_free"], "n_tets": int(sol.mesh.n_tets),
         "linear": {**lin, "stages_last_run_s": sol.timings, "cg_iterations": int(sol.solve["iterations"]),
@@ -127,8 +128,30 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
                                      "newton_iterations": info_fresh["newton_iterations"]},
         "newton_with_amg_reuse": {"wall_s": c4.wall, "cpu_s": c4.cpu, "cg_iterations": info["cg_iterations"],
                                   "amg_setups": info["amg_setups"], "newton_iterations": info["newton_iterations"]},
+        "assembly": assembly,
         "ratio": _ratios(nhb, lin),
     }
+
+
+def assembly_speed(nh, u, lam, mu, repeats: int = 5) -> dict:
+    """Best of ``repeats``: the linear stiffness and the neo-Hookean tangent on one pattern, and the
+    kinematics (F, J, F^-T G) and internal force the tangent needs, CPU seconds."""
+    from solver.fem import assemble_elasticity
+
+    st = nh.state(u)
+    nh.tangent(st)   # the constant mu term is assembled once, at the first tangent
+
+    def best(fn):
+        out = []
+        for _ in range(repeats):
+            with _Clock() as c:
+                fn()
+            out.append(c.cpu)
+        return min(out)
+    t_lin = best(lambda: assemble_elasticity(nh.nodes, nh.tets, lam, mu, nh.pattern))
+    t_tan = best(lambda: nh.tangent(st))
+    return {"linear_stiffness_cpu_s": t_lin, "tangent_cpu_s": t_tan, "tangent_over_linear": t_tan / t_lin,
+            "state_cpu_s": best(lambda: nh.state(u)), "internal_force_cpu_s": best(lambda: nh.internal_force(st))}
 
 
 def run(case_id: str, fine_voxels: float | None, repeats: int = 2) -> dict:

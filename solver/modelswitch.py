@@ -18,6 +18,22 @@ log = logging.getLogger(__name__)
 
 STRAIN_THRESHOLD = 0.15   # volume p99 principal strain: linear elasticity is honest to ~10-15 % strain
 DETF_THRESHOLD = 0.2      # any element this compressed (or folded) is far outside the linear regime
+# linear cases also record the linear model's error estimated by one Newton correction (about one
+# linear solve); the switch does not use it, the truth error bar can
+ESTIMATE_LINEAR_MODEL_ERROR = True
+REGIONS = ("prostate", "bladder", "rectum")
+
+
+def region_node_means(mesh, values: np.ndarray) -> dict:
+    """Mean of a nodal quantity (N,) over all nodes ("domain") and the nodes of each organ's tets."""
+    from . import labels as L
+    ids = {v: k for k, v in L.PELVIS_LABELS.items()}
+    out = {"domain": float(values.mean())}
+    for r in REGIONS:
+        nodes = np.unique(mesh.tets[mesh.material == ids[r]])
+        if nodes.size:
+            out[r] = float(values[nodes].mean())
+    return out
 
 
 def model_decision(p99_strain: float, min_det_f: float) -> tuple[str, str]:
@@ -43,7 +59,7 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     """
     from .hyperelastic import NeoHookean, require_unfolded
     from .meshcheck import min_jacobian
-    from .newton import NewtonSettings, solve_neo_hookean
+    from .newton import NewtonSettings, first_correction, solve_neo_hookean
     from .pipeline import element_strain, volume_percentile
 
     m = sol.mesh
@@ -54,9 +70,6 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     stats = {"model": model, "model_reason": reason,
              "model_criteria": {"strain_threshold": STRAIN_THRESHOLD, "det_f_threshold": DETF_THRESHOLD,
                                 "linear_p99_principal_strain": p99, "linear_min_det_F": jmin}}
-    if model == "linear":
-        require_unfolded(m.nodes, m.tets, sol.u, "linear field")
-        return sol, stats
     t0 = time.perf_counter()
     nh = NeoHookean(m.nodes, m.tets, lam, mu)
     dofs, vals = sol.bc.fixed_dofs()
@@ -64,10 +77,21 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     if sol.bc.info.get("kind") == "pressure":
         faces, p = m.faces["bladder_lumen"], float(sol.bc.info["pressure_kPa"])
     s = newton_settings or NewtonSettings(linear=linear_settings)
+    if model == "linear":
+        require_unfolded(m.nodes, m.tets, sol.u, "linear field")
+        if ESTIMATE_LINEAR_MODEL_ERROR:
+            du = first_correction(nh, dofs, vals, sol.u, faces=faces, pressure=p, settings=s)
+            stats["linear_model_error_estimate_mm"] = {
+                **region_node_means(m, np.linalg.norm(du, axis=1)), "time_s": time.perf_counter() - t0,
+                "kind": "mean |du| over each region's nodes, du = one neo-Hookean Newton correction from the linear "
+                        "field (= u_neo-Hookean - u_linear to relative O(load))"}
+        return sol, stats
     u, info = solve_neo_hookean(nh, dofs, vals, sol.u, faces=faces, pressure=p, settings=s)
     require_unfolded(m.nodes, m.tets, u, "neo-Hookean field")
     umag_lin = np.linalg.norm(sol.u[prost], axis=1) if prost.size else None
     stats["nonlinear_solve"] = info
+    stats["model_difference_mm"] = {**region_node_means(m, np.linalg.norm(u - sol.u, axis=1)),
+                                    "kind": "mean |u_neo-Hookean - u_linear| over each region's nodes"}
     stats["linear_field"] = {"min_det_F": jmin, "n_folded": int((min_jacobian(m.nodes, m.tets, sol.u) <= 0).sum()),
                              "prostate_mean_displacement_mm": float(umag_lin.mean()) if umag_lin is not None else None,
                              "solve": sol.solve}

@@ -244,3 +244,26 @@ def _timed(times, key, fn, *args):
     out = fn(*args)
     times[key] += time.perf_counter() - t
     return out
+
+
+def first_correction(model: NeoHookean, fixed_dofs, fixed_vals, u, faces=None, pressure: float = 0.0,
+                     settings: NewtonSettings | None = None) -> np.ndarray:
+    """One Newton correction du (N, 3) mm of the full-load neo-Hookean problem from u (N, 3).
+
+    From the linear solution it estimates the linear model's error: the residual there is
+    O(load^2) and the tangent is the linear stiffness to O(load), so du = u_nh - u_lin to a
+    relative O(load). Costs about one linear solve. The Dirichlet values of u must be exact.
+    """
+    s = settings or NewtonSettings()
+    with single_thread_blas():
+        prob = _Problem(model, fixed_dofs, fixed_vals, faces, pressure)
+        uf = np.asarray(u, dtype=np.float64).ravel()
+        st = model.state(uf)
+        if not st.valid:
+            raise ValueError("first_correction needs an unfolded field")
+        R, _, Kp = prob.residual(uf, 1.0, st)
+        b = -R[prob.free]
+        du = np.zeros(model.n_dof)
+        if np.linalg.norm(b) > 0:
+            du[prob.free] = _Amg(prob, s).solve(prob.condensed_tangent(st, Kp), b, 1e-6 * np.linalg.norm(b))[0]
+    return du.reshape(-1, 3)

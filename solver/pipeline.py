@@ -379,6 +379,8 @@ def simulate(scene, progress: bool = True):
 
     stats = case_stats(sol, anat, dice, level_report, scene.materials)
     stats.update(model_stats)
+    if model_stats["model"] != "linear":  # the strain warning is about the linear model, which was replaced
+        stats["warnings"] = [w for w in stats["warnings"] if "linear elasticity is not honest" not in w]
     stats["truth_self_score"] = self_score
     stats["truth_field_timings"] = tf.timings
     timings["total"] = time.perf_counter() - t_all

@@ -102,6 +102,19 @@ def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
     sol1 = solve_level(sc, anat, 1.0, load=sc.load.model_copy(update={"scale": 1.0}))
     same, st1 = apply_model(sol1, *lame_per_element(sol1.mesh, sc.materials), sc.solver_settings())
     assert st1["model"] == "linear" and same is sol1 and "<=" in st1["model_reason"]
+    # the recorded linear model error (one Newton correction) against the actual neo-Hookean difference
+    est = st1["linear_model_error_estimate_mm"]
+    nh = NeoHookean(sol1.mesh.nodes, sol1.mesh.tets, *lame_per_element(sol1.mesh, sc.materials))
+    dofs, vals = sol1.bc.fixed_dofs()
+    u_nh, _ = solve_neo_hookean(nh, dofs, vals, sol1.u)
+    from solver.modelswitch import region_node_means
+    actual = region_node_means(sol1.mesh, np.linalg.norm(u_nh - sol1.u, axis=1))
+    assert actual["prostate"] > 0.05                   # x1 is linear by the switch, yet differs by this much
+    for r in ("domain", "prostate", "bladder", "rectum"):
+        if actual[r] == 0.0:                           # a wall whose nodes are all prescribed
+            assert est[r] == 0.0
+        else:
+            assert 0.7 <= est[r] / actual[r] <= 1.3, (r, est[r], actual[r])
     path = build_case(sc, tmp_path, progress=False)
     st = BundleReader(path).stats
     assert st["model"] == "neo-hookean" and st["model_criteria"]["linear_min_det_F"] <= 0
@@ -135,3 +148,36 @@ def test_folded_field_is_never_written(tmp_path):
     assert not (tmp_path / "test" / "fold.h5").exists() and not list((tmp_path / "test").glob("*.tmp"))
     ok = write_bundle(tmp_path / "test" / "ok.h5", replace(case, mesh_model="neo-hookean"))
     assert read_bundle(ok).mesh_model == "neo-hookean"
+
+
+def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch):
+    """exp2's bladder pressure forced through the neo-Hookean path (threshold lowered): the load
+    follows the deformed lumen surface, equilibrium holds with that load, and
+    the two models' relative difference shrinks in proportion to the load."""
+    from solver import modelswitch
+    from solver.anatomy import build_anatomy
+    from solver.pipeline import lame_per_element, solve_level
+    from solver.scene import GridSpec, MeshSettings, Scene
+
+    sc = Scene(case_id="nh-exp2", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
+               mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False),
+               load={"kind": "pressure", "bladder_pressure_kPa": -0.45})
+    sol = solve_level(sc, build_anatomy(sc), 2.0)
+    monkeypatch.setattr(modelswitch, "STRAIN_THRESHOLD", -1.0)
+    lam, mu = lame_per_element(sol.mesh, sc.materials)
+    out, st = modelswitch.apply_model(sol, lam, mu, sc.solver_settings())
+    assert st["model"] == "neo-hookean" and st["pressure_load"].startswith("follower")
+    m = sol.mesh
+    nh = NeoHookean(m.nodes, m.tets, lam, mu)
+    from solver.hyperelastic import follower_pressure
+    fe, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], -0.45)
+    R = (nh.internal_force(nh.state(out.u)) - fe).reshape(-1, 3)
+    free = np.setdiff1d(np.arange(len(m.nodes)), sol.bc.fixed_nodes)
+    assert np.linalg.norm(R[free]) <= 1e-8 * np.linalg.norm(fe)
+    rel = np.linalg.norm(out.u - sol.u) / np.linalg.norm(sol.u)
+    # a tenth of the pressure: the models' relative difference is first order in the load
+    anat = build_anatomy(sc)
+    small = solve_level(sc, anat, 2.0, load=sc.load.model_copy(update={"scale": 0.1}))
+    out_s, _ = modelswitch.apply_model(small, lam, mu, sc.solver_settings())
+    rel_s = np.linalg.norm(out_s.u - small.u) / np.linalg.norm(small.u)
+    assert 5.0 < rel / rel_s < 20.0, (rel, rel_s)
