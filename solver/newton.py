@@ -29,7 +29,7 @@ class NewtonSettings(BaseModel):
     """Nonlinear solver settings, plain data recorded with each case."""
     model_config = ConfigDict(extra="forbid")
 
-    rtol: float = 1e-9         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||), at full load
+    rtol: float = 1e-8         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||), at full load (linear CG: 1e-8)
     step_rtol: float = 1e-3    # the same at intermediate load steps (path points for the next predictor)
     max_iterations: int = 12   # Newton iterations per load step
     first_dt: float = 1.0

@@ -119,7 +119,7 @@ def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
     st = BundleReader(path).stats
     assert st["model"] == "neo-hookean" and st["model_criteria"]["linear_min_det_F"] <= 0
     assert st["min_det_jacobian"] > 0 and not st["folding"] and st["linear_field"]["n_folded"] > 0
-    assert st["nonlinear_solve"]["relative_residual"] <= 1e-9
+    assert st["nonlinear_solve"]["relative_residual"] <= 1e-8
     assert st["prostate_mean_displacement_mm"] > st["linear_field"]["prostate_mean_displacement_mm"]
     with h5py.File(path) as f:
         assert f["mesh/displacement"].attrs["model"] == "neo-hookean"
