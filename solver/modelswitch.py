@@ -79,6 +79,8 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     s = newton_settings or NewtonSettings(linear=linear_settings)
     if model == "linear":
         require_unfolded(m.nodes, m.tets, sol.u, "linear field")
+        if faces is not None:
+            stats["pressure_load"] = "on the reference surface (small-strain linear model)"
         if ESTIMATE_LINEAR_MODEL_ERROR:
             du = first_correction(nh, dofs, vals, sol.u, faces=faces, pressure=p, settings=s)
             stats["linear_model_error_estimate_mm"] = {

@@ -252,7 +252,7 @@ def first_correction(model: NeoHookean, fixed_dofs, fixed_vals, u, faces=None, p
 
     From the linear solution it estimates the linear model's error: the residual there is
     O(load^2) and the tangent is the linear stiffness to O(load), so du = u_nh - u_lin to a
-    relative O(load). Costs about one linear solve. The Dirichlet values of u must be exact.
+    relative O(load). Costs one tangent, one AMG setup and CG to 1e-2 of the residual. The Dirichlet values of u must be exact.
     """
     s = settings or NewtonSettings()
     with single_thread_blas():
@@ -265,5 +265,6 @@ def first_correction(model: NeoHookean, fixed_dofs, fixed_vals, u, faces=None, p
         b = -R[prob.free]
         du = np.zeros(model.n_dof)
         if np.linalg.norm(b) > 0:
-            du[prob.free] = _Amg(prob, s).solve(prob.condensed_tangent(st, Kp), b, 1e-6 * np.linalg.norm(b))[0]
+            # an estimate: 1 % of the residual is plenty, and costs a third of the CG iterations
+            du[prob.free] = _Amg(prob, s).solve(prob.condensed_tangent(st, Kp), b, 1e-2 * np.linalg.norm(b))[0]
     return du.reshape(-1, 3)
