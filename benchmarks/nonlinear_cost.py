@@ -1,7 +1,7 @@
 """Cost of the neo-Hookean model against the linear one on the same case, side by side in one run.
 
     python -m benchmarks.nonlinear_cost [--case pelvis-quick-s0-ladder-x4] [--fine-voxels 1.0]
-                                        [--repeats 2] [--out results/nonlinear_cost.json]
+                                        [--repeats 2] [--stage-only] [--out results/nonlinear_cost.json]
 
 Two views of one pelvis case (a scene of a named suite), each mode run ``repeats`` times,
 alternating, with the minimum wall and CPU (process) time reported; ratios are neo-Hookean over
@@ -154,7 +154,7 @@ def assembly_speed(nh, u, lam, mu, repeats: int = 5) -> dict:
             "state_cpu_s": best(lambda: nh.state(u)), "internal_force_cpu_s": best(lambda: nh.internal_force(st))}
 
 
-def run(case_id: str, fine_voxels: float | None, repeats: int = 2) -> dict:
+def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: bool = False) -> dict:
     from solver.anatomy import build_anatomy
     from solver.suites import suite_scenes
 
@@ -162,9 +162,11 @@ def run(case_id: str, fine_voxels: float | None, repeats: int = 2) -> dict:
     scene = next(s for s in suite_scenes(suite) if s.case_id == case_id)
     h = fine_voxels if fine_voxels is not None else scene.mesh.levels[-1]
     anat = build_anatomy(scene)
-    return {"case_id": case_id, "repeats": repeats, "target_ratio_max": 3.0,
-            "solve_stage": solve_stage(scene, anat, h, repeats),
-            "case_end_to_end": case_end_to_end(scene, repeats)}
+    out = {"case_id": case_id, "repeats": repeats, "target_ratio_max": 3.0,
+           "solve_stage": solve_stage(scene, anat, h, repeats)}
+    if not stage_only:
+        out["case_end_to_end"] = case_end_to_end(scene, repeats)
+    return out
 
 
 def main(argv=None) -> dict:
@@ -172,15 +174,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--case", default="pelvis-quick-s0-ladder-x4")
     ap.add_argument("--fine-voxels", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=2, help="alternating runs per mode; the minimum is reported")
+    ap.add_argument("--stage-only", action="store_true", help="skip the whole-case runs (large suites)")
     ap.add_argument("--out", default="results/nonlinear_cost.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    res = run(args.case, args.fine_voxels, args.repeats)
+    res = run(args.case, args.fine_voxels, args.repeats, args.stage_only)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=2, sort_keys=True, default=float))
-    ss, ce = res["solve_stage"], res["case_end_to_end"]
+    ss, ce = res["solve_stage"], res.get("case_end_to_end", {})
     print(json.dumps({"case_id": res["case_id"], "dof": ss["dof"], "solve_stage_ratio": ss["ratio"],
-                      "case_end_to_end_ratio": ce["ratio"],
+                      "case_end_to_end_ratio": ce.get("ratio"),
                       **{m: {k: v for k, v in ss[m].items() if k not in ("steps", "runs") and not k.endswith("_s")}
                          for m in ("linear", "neo_hookean")}}, indent=1, default=float))
     return res

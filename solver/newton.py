@@ -59,7 +59,8 @@ class _Problem:
         self.fixed = np.asarray(fixed_dofs, dtype=np.int64).ravel()
         self.g = np.zeros(n)
         self.g[self.fixed] = np.broadcast_to(np.asarray(fixed_vals, dtype=np.float64).ravel(), self.fixed.shape)
-        mask = np.ones(n, dtype=bool)
+        mask = np.zeros(n, dtype=bool)     # dofs of nodes in no element stay at 0, as in solver.linsolve
+        mask[(3 * np.unique(model.tets)[:, None] + np.arange(3)).ravel()] = True
         mask[self.fixed] = False
         self.free = np.flatnonzero(mask)
         self.faces, self.pressure = faces, float(pressure)
@@ -150,7 +151,7 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
     amg = _Amg(prob, s)
     ulin = np.asarray(u_linear, dtype=np.float64).ravel()
     hist = [(0.0, np.zeros(model.n_dof))]
-    t, dt, steps, failures = 0.0, min(s.first_dt, 1.0), [], 0
+    t, dt, steps, failures, failed = 0.0, min(s.first_dt, 1.0), [], 0, []
     times = {"state": 0.0, "residual": 0.0, "tangent": 0.0}
     while t < 1.0 - 1e-12:
         if len(steps) + failures >= s.max_steps:
@@ -167,12 +168,13 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
             dt = min(2.0 * dt, 1.0) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
         else:
             failures += 1
+            failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure")})
             log.info("load step to t=%.4f failed (%s); halving", t_new, rec.get("failure"))
             dt *= 0.5
             if dt < s.min_dt:
                 break
     info = {"model": "neo-hookean", "load_steps": len(steps), "failed_steps": failures, "steps": steps,
-            "newton_iterations": int(sum(r["newton_iterations"] for r in steps)),
+            "failed": failed, "newton_iterations": int(sum(r["newton_iterations"] for r in steps + failed)),
             "cg_iterations": int(amg.iterations), "amg_setups": amg.setups, "amg_reuses": amg.reuses,
             "times": {**times, "amg_setup": amg.setup_s, "cg": amg.solve_s, "total": time.perf_counter() - t0},
             "settings": s.model_dump(mode="json"), "n_free": int(len(prob.free)),
