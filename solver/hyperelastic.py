@@ -179,3 +179,20 @@ def require_unfolded(nodes, tets, u, what: str = "displacement field") -> float:
             f"the {what} folds the mesh: {bad} of {len(J)} elements have det F <= 0 (min {np.nanmin(J):.3f}); "
             "a folded field is never written as truth. Lower the load, or solve it with the neo-Hookean model.")
     return float(J.min())
+
+
+def prescribed_folds(nodes, tets, fixed_dofs, fixed_vals) -> np.ndarray:
+    """Elements (indices) whose 12 dofs are all prescribed and whose prescribed motion alone
+    gives det F <= 0: no model can unfold them, whatever it does with the free dofs."""
+    nodes = np.asarray(nodes, dtype=np.float64)
+    u = np.zeros(nodes.size)
+    fixed = np.zeros(nodes.size, dtype=bool)
+    dofs = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+    u[dofs] = np.broadcast_to(np.asarray(fixed_vals, dtype=np.float64).ravel(), dofs.shape)
+    fixed[dofs] = True
+    tets = np.asarray(tets)
+    full = np.flatnonzero(fixed.reshape(-1, 3).all(axis=1)[tets].all(axis=1))
+    if full.size == 0:
+        return full
+    J = det_f(nodes, tets[full], u.reshape(-1, 3))
+    return full[~(J > 0)]

@@ -6,7 +6,7 @@ tangent of the path at t = 0; later ones extrapolate the last two converged stat
 correction solves the condensed tangent by CG preconditioned with pyamg smoothed aggregation
 (rigid-body modes); the hierarchy of an earlier tangent is reused until CG needs more than
 ``rebuild_growth`` times the iterations it needed right after a setup. A backtracking line
-search keeps det F > 0 and decreases the residual. Load steps grow after quick convergence and
+search keeps det F > 0 and decreases the residual (or, without a pressure load, the energy). Load steps grow after quick convergence and
 halve on failure; below ``min_dt`` a NewtonError is raised.
 """
 from __future__ import annotations
@@ -139,8 +139,18 @@ def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces
     ``fixed_dofs``/``fixed_vals``: Dirichlet dofs (3 node + comp) and their full-load values (mm);
     ``u_linear`` (N, 3): the linear solution at full load (the first predictor); ``faces`` (F, 3)
     with ``pressure`` (kPa): a follower pressure (orientation as solver.fem.pressure_load).
-    Raises NewtonError when a load step below ``settings.min_dt`` still fails.
+    Raises NewtonError when a load step below ``settings.min_dt`` still fails, and
+    FoldedFieldError at once when the prescribed data alone fold elements whose nodes are all
+    prescribed (measured on pelvis-v1 ladder x4, 2 mm mesh: 33k fully prescribed wall elements,
+    min det F -0.12 from the data alone).
     """
+    from solver.hyperelastic import FoldedFieldError, prescribed_folds
+
+    bad = prescribed_folds(model.nodes, model.tets, fixed_dofs, fixed_vals)
+    if bad.size:
+        raise FoldedFieldError(
+            f"the prescribed displacements alone fold {bad.size} elements whose nodes are all prescribed: no "
+            "model can give an unfolded field (a folded field is never written as truth); lower the load")
     with single_thread_blas():
         return _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, settings or NewtonSettings())
 
@@ -223,6 +233,12 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
             return False, u, rec
         rec["newton_iterations"] += 1
         alpha = 1.0
+        # accept a step that keeps det F > 0 and decreases the residual norm or, for a conservative
+        # (Dirichlet-only) problem, satisfies Armijo on the stored energy, the problem's own merit:
+        # it grows without bound as det F -> 0, so it steers away from folding
+        conservative = prob.faces is None
+        E0 = prob.model.energy(st) if conservative else None
+        slope = float(R[prob.free] @ du) if conservative else None
         for _ in range(s.line_search_halvings + 1):
             ut = u.copy()
             ut[prob.free] += alpha * du
@@ -230,6 +246,8 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
             if stt.valid:
                 Rt, sct, Kpt = _timed(times, "residual", prob.residual, ut, t, stt)
                 if np.linalg.norm(Rt[prob.free]) <= (1.0 - 1e-4 * alpha) * rn:
+                    break
+                if conservative and slope < 0 and prob.model.energy(stt) <= E0 + 1e-4 * alpha * slope:
                     break
             alpha *= 0.5
         else:

@@ -181,3 +181,17 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
     out_s, _ = modelswitch.apply_model(small, lam, mu, sc.solver_settings())
     rel_s = np.linalg.norm(out_s.u - small.u) / np.linalg.norm(small.u)
     assert 5.0 < rel / rel_s < 20.0, (rel, rel_s)
+
+
+def test_prescribed_data_that_folds_is_refused_before_newton():
+    """Every node of a box prescribed, one of them pushed through its neighbours: the data alone
+    fold elements no model can unfold, so the solve refuses at once with a clear error."""
+    p, t = jittered_box(n=4)
+    nh = NeoHookean(p, t, *fem.lame_parameters(30.0, 0.4))
+    g = np.zeros_like(p)
+    k = int(np.argmin(np.linalg.norm(p - 5.0, axis=1)))
+    g[k] = [8.0, 0.0, 0.0]
+    dofs = np.arange(p.size)
+    assert fem.min_jacobian(p, t, g).min() <= 0
+    with pytest.raises(FoldedFieldError, match="prescribed displacements alone fold"):
+        solve_neo_hookean(nh, dofs, g.ravel(), g)
