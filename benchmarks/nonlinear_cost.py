@@ -74,7 +74,8 @@ def case_end_to_end(scene, repeats: int) -> dict:
                 modelswitch.apply_model = lambda sol, *a, **k: (sol, {"model": "linear", "model_reason": "benchmark"})
             try:
                 with _Clock() as c:
-                    case, sol, _ = pipeline.simulate(scene, progress=False)
+                    sim = pipeline.simulate(scene, progress=False)
+                    case, sol = sim.case, sim.solution
             finally:
                 modelswitch.apply_model = real
             runs[mode].append({"wall_s": c.wall, "cpu_s": c.cpu})
@@ -90,7 +91,7 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
     followed by Newton from the linear solution and the truth fields of the neo-Hookean field."""
     from solver.hyperelastic import NeoHookean
     from solver.newton import NewtonSettings, solve_neo_hookean
-    from solver.pipeline import lame_per_element, solve_level
+    from solver.levels import lame_per_element, solve_level
     from solver.truth import truth_fields
 
     lin_runs, nh_runs = [], []

@@ -4,10 +4,11 @@ from __future__ import annotations
 import argparse
 import logging
 import time
+from pathlib import Path
 
-from . import crud
 from .config import Settings
-from .db import make_engine, make_session_factory, migrate, writing
+from .db import make_engine, migrate
+from .registry import register_cases
 
 log = logging.getLogger(__name__)
 
@@ -29,29 +30,6 @@ def wait_for_database(url: str, timeout_s: float = 30.0) -> None:
         engine.dispose()
 
 
-def register_cases(settings: Settings, paths=None) -> list[str]:
-    """Register every bundle under the given paths (default <DATA_DIR>/cases/**.h5). Idempotent."""
-    from solver.bundle import BundleError
-
-    engine = make_engine(settings.database_url)
-    factory = make_session_factory(engine)
-    done = []
-    try:
-        for root in paths or [settings.cases_dir]:
-            for p in crud.bundle_paths(root):
-                with writing(factory()) as s:
-                    try:
-                        case = crud.register_bundle(s, p)
-                        s.commit()
-                        done.append(case.case_id)
-                    except (BundleError, KeyError, ValueError, OSError) as exc:
-                        s.rollback()
-                        log.error("skipping %s: %s", p, exc)
-    finally:
-        engine.dispose()
-    return done
-
-
 def build_demo(settings: Settings) -> None:
     try:
         from solver.suites import build_suite_command
@@ -66,9 +44,18 @@ def build_demo(settings: Settings) -> None:
         raise SystemExit(f"building the demo suite failed (exit {rc})")
 
 
+def clean_tmp(settings: Settings) -> list[Path]:
+    """Partial uploads of a killed server: unlocked temp files not modified for ``tmp_grace_s``."""
+    from .storage import clean_tmp as clean_upload_tmp
+
+    return clean_upload_tmp(settings.uploads_dir, settings.tmp_grace_s)
+
+
 def prepare(settings: Settings, demo: bool = True) -> list[str]:
-    """The prestart order: wait for the DB, ``alembic upgrade head``, then seed the cases."""
+    """The prestart order: wait for the DB, ``alembic upgrade head``, then seed the cases; partial
+    uploads of an earlier process are removed first."""
     settings.data_dir.mkdir(parents=True, exist_ok=True)
+    clean_tmp(settings)
     wait_for_database(settings.database_url)
     migrate(settings.database_url)
     cases = register_cases(settings)
@@ -88,5 +75,10 @@ def serve_command(args) -> int:
     prepare(settings, demo=not getattr(args, "no_demo", False))
     app = create_app(settings)
     log.info("serving on http://%s:%s (docs at /docs)", args.host, args.port)
-    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log)
+    from .http_limits import LimitedHttpToolsProtocol  # 431 for oversized request heads, before parsing
+    from .observability import json_logs_enabled
+
+    # JSON logs: uvicorn's loggers propagate to the root handler instead of using their own format
+    uvicorn.run(app, host=args.host, port=args.port, log_level="info", access_log=settings.access_log,
+                http=LimitedHttpToolsProtocol, **({"log_config": None} if json_logs_enabled() else {}))
     return 0

@@ -11,6 +11,9 @@
   the closest points on the target and source voxel-face surfaces (sampled 4 x 4 per
   face), so the staircase of both label maps cancels. Or matched to target surface point
   sets (surface meshes): each node goes to its closest target point.
+- ``match`` (experiment 1 as the paper's section 3.1): ``surface`` matching to the target label map
+  of a day-2 anatomy that the anatomy generator draws at another filling (``solver.matching.day2_load``,
+  ``day2_targets``); the pipeline passes that map as ``target_labels``.
 - ``pressure`` (experiment 2): bladder lumen pressure in kPa on the lumen faces,
   oriented so that p > 0 inflates the bladder (see scene.PressureLoad).
 - ``scale`` multiplies every load. Bones and the outer ROI boundary are fixed (u = 0);
@@ -31,6 +34,7 @@ from scipy.spatial import cKDTree
 from . import labels as L
 from .fields import sample_field
 from .grid import Grid
+from .matching import day2_load, day2_targets, free_neck, smooth_offsets  # noqa: F401  (day2_*: public here too)
 from .mesh import PelvisMesh
 
 log = logging.getLogger(__name__)
@@ -233,6 +237,9 @@ def surface_displacements(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load
                            "rectum_distension_mm": float(load.rectum_distension_mm), "n_nodes": int(ids.size)}
         else:
             matched, offsets = [], []
+            if organ == "bladder":
+                outer, inner = (free_neck(mesh, labels, grid, ids, getattr(load, "bladder_neck_free_mm", 0.0))
+                                for ids in (outer, inner))
             for ids, src, dst in ((outer, np.isin(labels, (wall, lumen)), np.isin(target_labels, (wall, lumen))),
                                   (inner, labels == lumen, target_labels == lumen)):
                 if ids.size == 0:
@@ -242,6 +249,9 @@ def surface_displacements(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load
                 x = mesh.nodes[ids]
                 matched.append(ids)
                 offsets.append(closest_surface_point(x, dst, grid) - closest_surface_point(x, src, grid))
+            sm = getattr(load, "smooth_mm", 0.0)
+            if sm > 0 and matched:
+                offsets = smooth_offsets(mesh.nodes, matched, offsets, sm)
             nodes_all += matched
             vals_all += offsets
             info[organ] = _match_info("target", matched, offsets)
@@ -261,8 +271,10 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
     force = np.zeros(3 * n)
     loaded = np.zeros(0, np.int32)
     info: dict = {"kind": load.kind, "scale": float(load.scale)}
-    if load.kind == "surface":
-        if target_surfaces is None and target_labels is None and load.target_labels_path:
+    if load.kind == "match" and target_labels is None and target_surfaces is None:
+        raise ValueError("a match load needs the day-2 target label map (solver.loads.day2_targets)")
+    if load.kind in ("surface", "match"):
+        if target_surfaces is None and target_labels is None and getattr(load, "target_labels_path", None):
             import SimpleITK as sitk
             timg = sitk.ReadImage(str(load.target_labels_path))
             diff = grid.mismatch(Grid.from_sitk(timg))

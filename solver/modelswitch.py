@@ -60,7 +60,7 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     from .hyperelastic import NeoHookean, require_unfolded
     from .meshcheck import min_jacobian
     from .newton import NewtonSettings, first_correction, solve_neo_hookean
-    from .pipeline import element_strain, volume_percentile
+    from .casestats import element_strain, volume_percentile
 
     m = sol.mesh
     p99 = volume_percentile(element_strain(m.nodes, m.tets, sol.u), m.nodes, m.tets, 0.99)

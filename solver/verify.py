@@ -11,6 +11,7 @@ Checks (each reports name, passed, figures):
 3.-5. ``nh_patch_test``, ``nh_sphere``, ``nh_small_load``: the neo-Hookean model (solver/nhverify.py).
 6./7. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
    that module exists; otherwise they are reported as not available and count as failed.
+5./6. ``discretization_estimate`` and ``box_sensitivity`` (solver/verify_truth.py).
 """
 from __future__ import annotations
 
@@ -18,12 +19,12 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from solver import fem
+from solver.checks import Check
 from solver.sphere import LameSphere, l2_error, octant_mesh
 
 log = logging.getLogger(__name__)
@@ -35,16 +36,6 @@ P2_QUICK_LEVELS = (4, 6)
 RATE_MIN = 1.8
 L2_MAX = 0.005
 LAYER_RATIO = 0.45  # radial layers per angular subdivision: near-isotropic elements for b = 2a
-
-
-@dataclass
-class Check:
-    name: str
-    passed: bool
-    figures: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return {"name": self.name, "passed": bool(self.passed), "figures": self.figures}
 
 
 def fitted_rate(dofs, errors) -> float:
@@ -221,6 +212,8 @@ def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = 
     checks = [lame_check(quick), patch_check()] + nonlinear_checks(quick)
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
+        from solver.verify_truth import truth_checks  # the truth's error bar (solver/verify_truth.py)
+        checks += truth_checks(quick)
     return checks
 
 
@@ -292,6 +285,8 @@ def verify_command(args) -> int:
     passed = all(c.passed for c in checks)
     if plot:
         plot_lame(checks[0], plot)
+        from solver.experiments import anatomy_slices  # axial/coronal/sagittal anatomy view beside the charts
+        anatomy_slices(Path(plot).with_name(Path(plot).stem + "_anatomy.png"), quick=quick)
     if getattr(args, "json", False):
         obj = {"passed": passed, "quick": quick, "time_s": time.perf_counter() - t,
                "checks": [c.to_dict() for c in checks]}

@@ -85,19 +85,20 @@ def test_model_decision_thresholds():
 
 
 def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
-    """pelvis-quick grid, one coarse level: x1 stays linear; x4 (whose linear field folds) is
+    """pelvis-quick grid, one level: x1 stays linear; x2 (volume p99 strain above the threshold) is
     solved neo-Hookean automatically, recorded in stats and in the mesh/displacement attr."""
     import h5py
 
     from solver.anatomy import build_anatomy
     from solver.bundle import BundleReader
     from solver.modelswitch import apply_model
-    from solver.pipeline import build_case, lame_per_element, solve_level
+    from solver.levels import lame_per_element, solve_level
+    from solver.pipeline import build_case
     from solver.scene import GridSpec, MeshSettings, Scene
 
     sc = Scene(case_id="nh-x4", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
                mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
-               load={"kind": "surface", "scale": 4.0})
+               load={"kind": "surface", "scale": 2.0})
     anat = build_anatomy(sc)
     sol1 = solve_level(sc, anat, 1.0, load=sc.load.model_copy(update={"scale": 1.0}))
     same, st1 = apply_model(sol1, *lame_per_element(sol1.mesh, sc.materials), sc.solver_settings())
@@ -117,8 +118,9 @@ def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
             assert 0.7 <= est[r] / actual[r] <= 1.3, (r, est[r], actual[r])
     path = build_case(sc, tmp_path, progress=False)
     st = BundleReader(path).stats
-    assert st["model"] == "neo-hookean" and st["model_criteria"]["linear_min_det_F"] <= 0
-    assert st["min_det_jacobian"] > 0 and not st["folding"] and st["linear_field"]["n_folded"] > 0
+    crit = st["model_criteria"]
+    assert st["model"] == "neo-hookean" and crit["linear_p99_principal_strain"] > crit["strain_threshold"]
+    assert st["min_det_jacobian"] > 0 and not st["folding"]
     assert st["nonlinear_solve"]["relative_residual"] <= 1e-8
     assert st["prostate_mean_displacement_mm"] > st["linear_field"]["prostate_mean_displacement_mm"]
     with h5py.File(path) as f:
@@ -156,7 +158,7 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
     the two models' relative difference shrinks in proportion to the load."""
     from solver import modelswitch
     from solver.anatomy import build_anatomy
-    from solver.pipeline import lame_per_element, solve_level
+    from solver.levels import lame_per_element, solve_level
     from solver.scene import GridSpec, MeshSettings, Scene
 
     sc = Scene(case_id="nh-exp2", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
