@@ -17,7 +17,7 @@ import numpy as np
 from solver import fem
 from solver.hyperelastic import NeoHookean
 from solver.newton import NewtonSettings, solve_neo_hookean
-from solver.sphere import NeoHookeanSphere, l2_error, octant_mesh
+from solver.sphere import LAYER_RATIO, NeoHookeanSphere, fitted_rate, l2_error, octant_mesh
 
 NH_FULL_LEVELS = (12, 16, 24, 32, 48)
 NH_QUICK_LEVELS = (4, 6, 8)
@@ -65,7 +65,6 @@ def patch(seed: int = 0) -> dict:
 
 def sphere_level(n: int, s: NeoHookeanSphere, exact) -> dict:
     """One octant level: linear predictor, Newton with the follower pressure, L2 error."""
-    from solver.verify import LAYER_RATIO
     t0 = time.perf_counter()
     m = octant_mesh(n, max(2, round(LAYER_RATIO * n)), s.a, s.b)
     lam, mu = fem.lame_parameters(s.E, s.nu)
@@ -81,7 +80,6 @@ def sphere_level(n: int, s: NeoHookeanSphere, exact) -> dict:
 
 
 def sphere(quick: bool) -> dict:
-    from solver.verify import fitted_rate
     s = NeoHookeanSphere()
     exact = s.displacement_function()
     rows = [sphere_level(n, s, exact) for n in (NH_QUICK_LEVELS if quick else NH_FULL_LEVELS)]

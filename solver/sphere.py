@@ -13,6 +13,15 @@ from dataclasses import dataclass
 import numpy as np
 
 
+LAYER_RATIO = 0.45  # radial layers per angular subdivision: near-isotropic elements for b = 2a
+
+
+def fitted_rate(dofs, errors) -> float:
+    """Slope of log(error) against log(h), h = DOF^(-1/3)."""
+    h = np.asarray(dofs, dtype=float) ** (-1.0 / 3.0)
+    return float(np.polyfit(np.log(h), np.log(np.asarray(errors, dtype=float)), 1)[0])
+
+
 @dataclass(frozen=True)
 class LameSphere:
     a: float = 10.0         # inner radius, mm

@@ -25,7 +25,7 @@ import numpy as np
 
 from solver import fem
 from solver.checks import Check
-from solver.sphere import LameSphere, l2_error, octant_mesh
+from solver.sphere import LAYER_RATIO, LameSphere, fitted_rate, l2_error, octant_mesh  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -35,13 +35,6 @@ P2_FULL_LEVELS = (6, 8, 12, 16)  # informational: P2 at nu = 0.49 (scikit-fem ge
 P2_QUICK_LEVELS = (4, 6)
 RATE_MIN = 1.8
 L2_MAX = 0.005
-LAYER_RATIO = 0.45  # radial layers per angular subdivision: near-isotropic elements for b = 2a
-
-
-def fitted_rate(dofs, errors) -> float:
-    """Slope of log(error) against log(h), h = DOF^(-1/3)."""
-    h = np.asarray(dofs, dtype=float) ** (-1.0 / 3.0)
-    return float(np.polyfit(np.log(h), np.log(np.asarray(errors, dtype=float)), 1)[0])
 
 
 def lame_level(n: int, sphere: LameSphere, settings: fem.SolverSettings | None = None) -> dict:
