@@ -1,6 +1,6 @@
 """Cost of the neo-Hookean model against the linear one on the same case, side by side in one run.
 
-    python -m benchmarks.nonlinear_cost [--case pelvis-quick-s0-ladder-x4] [--fine-voxels 1.0]
+    python -m benchmarks.nonlinear_cost [--case pelvis-quick-c00-ladder-x4] [--fine-voxels 1.0]
                                         [--repeats 2] [--stage-only] [--out results/nonlinear_cost.json]
 
 Two views of one pelvis case (a scene of a named suite), each mode run ``repeats`` times,
@@ -159,7 +159,7 @@ def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: b
     from solver.anatomy import build_anatomy
     from solver.suites import suite_scenes
 
-    suite = case_id.rsplit("-s", 1)[0]
+    suite = case_id.rsplit("-c", 1)[0]
     scene = next(s for s in suite_scenes(suite) if s.case_id == case_id)
     h = fine_voxels if fine_voxels is not None else scene.mesh.levels[-1]
     anat = build_anatomy(scene)
@@ -172,7 +172,7 @@ def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: b
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--case", default="pelvis-quick-s0-ladder-x4")
+    ap.add_argument("--case", default="pelvis-quick-c00-ladder-x4")
     ap.add_argument("--fine-voxels", type=float, default=None)
     ap.add_argument("--repeats", type=int, default=2, help="alternating runs per mode; the minimum is reported")
     ap.add_argument("--stage-only", action="store_true", help="skip the whole-case runs (large suites)")
