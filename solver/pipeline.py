@@ -90,7 +90,13 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     targets = day2_targets(scene)  # day-2 label map of a surface-matching (match) load, else None
     sel = stage("mesh+solve", "mesh_and_solve", solve_with_level_selection, scene, anat, target_labels=targets,
                 progress=bar)
-    sol = sel.solution
+    # model switch (solver/modelswitch.py): neo-Hookean where the linear strain is not small; refuses folds
+    from solver.levels import lame_per_element
+    from solver.modelswitch import apply_model
+    t0 = time.perf_counter()
+    sol, model_stats = apply_model(sel.solution, *lame_per_element(sel.solution.mesh, scene.materials),
+                                   scene.solver_settings())
+    timings["model"] = time.perf_counter() - t0
     timings["chosen_level"] = sol.timings
     box = stage("box sensitivity", "box_sensitivity", box_sensitivity, scene, anat, sel.coarsest_voxels, sel.coarsest,
                 target_labels=targets)
@@ -108,6 +114,9 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     dice = mesh_label_dice(sol.mesh, anat.labels, grid, tet_index=tf.tet_index_ref)  # no third location
 
     stats = case_stats(sol, anat, dice, sel.report, scene.materials)
+    stats.update(model_stats)
+    if model_stats["model"] != "linear":  # the strain warning is about the linear model, which was replaced
+        stats["warnings"] = [w for w in stats["warnings"] if "linear elasticity is not honest" not in w]
     stats["truth_self_score"] = self_score
     stats["box_sensitivity"] = box
     stats["truth_uncertainty_mm"], stats["truth_uncertainty_parts_mm"] = truth_uncertainty(
@@ -126,7 +135,8 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
         forward=fwd32, inverse=inv32, valid=valid, scene=scene.resolved(), stats=stats,
         solver_version=__version__, mesh_nodes=sol.mesh.nodes, mesh_tets=sol.mesh.tets,
         mesh_material=sol.mesh.material, mesh_displacement=sol.u,
-        mesh_constrained=sol.bc.fixed_nodes, mesh_loaded=sol.bc.loaded_nodes, material_table=mat_table)
+        mesh_constrained=sol.bc.fixed_nodes, mesh_loaded=sol.bc.loaded_nodes, material_table=mat_table,
+        mesh_model=model_stats["model"])
     return SimulatedCase(case=case, solution=sol, anatomy=anat)
 
 

@@ -8,7 +8,8 @@ Checks (each reports name, passed, figures):
    case nu = 0.49 are reported.
 2. ``patch_test``: a random linear field prescribed on the boundary of a jittered mesh is
    reproduced at interior nodes to round-off, and K times each rigid-body mode vanishes.
-3./4. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
+3.-5. ``nh_patch_test``, ``nh_sphere``, ``nh_small_load``: the neo-Hookean model (solver/nhverify.py).
+6./7. ``verification_experiment`` and ``pelvis_convergence`` from ``solver.experiments`` when
    that module exists; otherwise they are reported as not available and count as failed.
 5./6. ``discretization_estimate`` and ``box_sensitivity`` (solver/verify_truth.py).
 """
@@ -24,7 +25,7 @@ import numpy as np
 
 from solver import fem
 from solver.checks import Check
-from solver.sphere import LameSphere, l2_error, octant_mesh
+from solver.sphere import LAYER_RATIO, LameSphere, fitted_rate, l2_error, octant_mesh  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -34,13 +35,6 @@ P2_FULL_LEVELS = (6, 8, 12, 16)  # informational: P2 at nu = 0.49 (scikit-fem ge
 P2_QUICK_LEVELS = (4, 6)
 RATE_MIN = 1.8
 L2_MAX = 0.005
-LAYER_RATIO = 0.45  # radial layers per angular subdivision: near-isotropic elements for b = 2a
-
-
-def fitted_rate(dofs, errors) -> float:
-    """Slope of log(error) against log(h), h = DOF^(-1/3)."""
-    h = np.asarray(dofs, dtype=float) ** (-1.0 / 3.0)
-    return float(np.polyfit(np.log(h), np.log(np.asarray(errors, dtype=float)), 1)[0])
 
 
 def lame_level(n: int, sphere: LameSphere, settings: fem.SolverSettings | None = None) -> dict:
@@ -194,8 +188,21 @@ def experiment_checks(quick: bool, pelvis_plot: str | None = None) -> list[Check
     return out
 
 
+def nonlinear_checks(quick: bool) -> list[Check]:
+    """The neo-Hookean verification (solver.nhverify); each figure is named in its check."""
+    from solver import nhverify
+
+    out = []
+    for name, fn in (("nh_patch_test", nhverify.patch), ("nh_sphere", lambda: nhverify.sphere(quick)),
+                     ("nh_small_load", nhverify.small_load)):
+        t = time.perf_counter()
+        res = fn()
+        out.append(Check(name, bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t}))
+    return out
+
+
 def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = None) -> list[Check]:
-    checks = [lame_check(quick), patch_check()]
+    checks = [lame_check(quick), patch_check()] + nonlinear_checks(quick)
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
         from solver.verify_truth import truth_checks  # the truth's error bar (solver/verify_truth.py)
@@ -249,6 +256,13 @@ def _summary_line(c: Check) -> str:
                 f"{f['nu_0.49_locking']['p2_reference'][-1]['dof']} DOF")
     if c.name == "patch_test":
         return f"interior error {f['max_rel_error_interior']:.1e} (rel), K*RBM {f['K_rigid_modes_rel']:.1e}"
+    if c.name == "nh_patch_test":
+        return f"homogeneous F (det {f['det_F0']:.2f}) interior error {f['max_rel_error_interior']:.1e} (rel)"
+    if c.name == "nh_sphere":
+        return (f"follower pressure {f['pressure_kPa']} kPa, hoop stretch {f['inner_hoop_stretch']:.3f}: "
+                f"L2 {100 * f['finest_l2_rel']:.3f} % at {f['finest_dof']} DOF, rate {f['rate']:.2f}")
+    if c.name == "nh_small_load":
+        return f"|u_nh - u_lin| ~ s^{f['rate']:.3f} over s = {[r['scale'] for r in f['levels']]}"
     if f.get("status") in ("not available", "error"):
         return f"{f['status']}: {f.get('reason') or f.get('error')}"
     return ", ".join(f"{k}={v}" for k, v in f.items() if isinstance(v, (int, float, str)))[:300]

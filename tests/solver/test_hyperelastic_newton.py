@@ -1,0 +1,199 @@
+"""Newton with load stepping (solver/newton.py) and the model switch (solver/modelswitch.py)."""
+import numpy as np
+import pytest
+
+from solver import fem
+from solver.hyperelastic import FoldedFieldError, NeoHookean
+from solver.modelswitch import DETF_THRESHOLD, STRAIN_THRESHOLD, model_decision
+from solver.newton import NewtonError, NewtonSettings, solve_neo_hookean
+
+from .test_fem import jittered_box
+
+
+def _twist(p, angle, press):
+    """Bottom of the 10 mm box fixed; the top rotated by ``angle`` about its centre and pressed down."""
+    bot, top = np.flatnonzero(p[:, 2] < 1e-9), np.flatnonzero(p[:, 2] > 10 - 1e-9)
+    x = p[top] - [5.0, 5.0, 0.0]
+    c, s = np.cos(angle), np.sin(angle)
+    g = np.stack([c * x[:, 0] - s * x[:, 1] - x[:, 0], s * x[:, 0] + c * x[:, 1] - x[:, 1],
+                  np.full(len(top), -press)], axis=1)
+    nodes = np.concatenate([bot, top])
+    return (3 * nodes[:, None] + np.arange(3)).ravel(), np.concatenate([np.zeros((len(bot), 3)), g]).ravel()
+
+
+@pytest.fixture(scope="module")
+def twisted():
+    p, t = jittered_box(n=7)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    dofs, vals = _twist(p, 1.2, 4.0)
+    K = fem.assemble_elasticity(p, t, lam, mu)
+    u_lin, _ = fem.solve_elasticity(K, np.zeros(K.shape[0]), dofs, vals, nodes=p)
+    return p, t, lam, mu, dofs, vals, u_lin
+
+
+def test_newton_converges_quadratically_to_equilibrium(twisted):
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    u, info = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(rtol=1e-11))
+    st = nh.state(u)
+    assert st.J.min() > 0 and info["min_det_F"] == pytest.approx(st.J.min())
+    free = np.setdiff1d(np.arange(3 * len(p)), dofs)
+    f = nh.internal_force(st)
+    assert np.linalg.norm(f[free]) <= 1e-11 * np.linalg.norm(f[dofs])       # equilibrium, independently
+    assert np.allclose(u.ravel()[dofs], vals)
+    r = info["steps"][-1]["residuals"]
+    tail = [x for x in r if x < 1e-2]
+    assert any(b < 10 * a ** 1.7 for a, b in zip(tail, tail[1:]))           # the tangent is consistent
+    assert info["amg_reuses"] >= 1 and info["amg_setups"] < info["newton_iterations"]
+    assert np.abs(u - u_lin).max() > 0.3                                       # not the linear field
+
+
+def test_newton_failure_raises_with_report(twisted):
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    s = NewtonSettings(max_iterations=1, min_dt=0.25, rtol=1e-12, step_rtol=1e-12)
+    with pytest.raises(NewtonError, match="did not converge") as exc:
+        solve_neo_hookean(nh, dofs, vals, u_lin, settings=s)
+    assert exc.value.info["reached_t"] < 1.0 and exc.value.info["failed_steps"] >= 1
+
+
+def test_load_steps_halve_when_the_linear_predictor_folds():
+    """A 5 mm indentation of the 10 mm box's top with a lateral shear: the linear field folds."""
+    p, t = jittered_box(n=9)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    bot, top = np.flatnonzero(p[:, 2] < 1e-9), np.flatnonzero(p[:, 2] > 10 - 1e-9)
+    g = np.zeros((len(top), 3))
+    g[:, 2] = -5.0 * np.clip(1 - np.linalg.norm(p[top, :2] - 5, axis=1) / 3.5, 0, 1) ** 2
+    g[:, 0] = 0.3 * (p[top, 0] - 5)
+    nodes = np.concatenate([bot, top])
+    dofs, vals = (3 * nodes[:, None] + np.arange(3)).ravel(), np.concatenate([np.zeros((len(bot), 3)), g]).ravel()
+    K = fem.assemble_elasticity(p, t, lam, mu)
+    u_lin, _ = fem.solve_elasticity(K, np.zeros(K.shape[0]), dofs, vals, nodes=p)
+    assert fem.min_jacobian(p, t, u_lin).min() <= 0
+    u, info = solve_neo_hookean(NeoHookean(p, t, lam, mu), dofs, vals, u_lin)
+    assert info["failed_steps"] >= 1 and info["load_steps"] >= 2
+    assert fem.min_jacobian(p, t, u).min() > 0.1
+
+
+def test_model_decision_thresholds():
+    assert model_decision(0.5 * STRAIN_THRESHOLD, 0.9)[0] == "linear"
+    m, why = model_decision(1.5 * STRAIN_THRESHOLD, 0.9)
+    assert m == "neo-hookean" and "p99 principal strain" in why
+    m, why = model_decision(0.01, DETF_THRESHOLD)
+    assert m == "neo-hookean" and "det F" in why
+    assert model_decision(0.01, -0.3)[0] == "neo-hookean"
+
+
+def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
+    """pelvis-quick grid, one level: x1 stays linear; x2 (volume p99 strain above the threshold) is
+    solved neo-Hookean automatically, recorded in stats and in the mesh/displacement attr."""
+    import h5py
+
+    from solver.anatomy import build_anatomy
+    from solver.bundle import BundleReader
+    from solver.modelswitch import apply_model
+    from solver.levels import lame_per_element, solve_level
+    from solver.pipeline import build_case
+    from solver.scene import GridSpec, MeshSettings, Scene
+
+    sc = Scene(case_id="nh-x4", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
+               mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
+               load={"kind": "surface", "scale": 2.0})
+    anat = build_anatomy(sc)
+    sol1 = solve_level(sc, anat, 1.0, load=sc.load.model_copy(update={"scale": 1.0}))
+    same, st1 = apply_model(sol1, *lame_per_element(sol1.mesh, sc.materials), sc.solver_settings())
+    assert st1["model"] == "linear" and same is sol1 and "<=" in st1["model_reason"]
+    # the recorded linear model error (one Newton correction) against the actual neo-Hookean difference
+    est = st1["linear_model_error_estimate_mm"]
+    nh = NeoHookean(sol1.mesh.nodes, sol1.mesh.tets, *lame_per_element(sol1.mesh, sc.materials))
+    dofs, vals = sol1.bc.fixed_dofs()
+    u_nh, _ = solve_neo_hookean(nh, dofs, vals, sol1.u)
+    from solver.modelswitch import region_node_means
+    actual = region_node_means(sol1.mesh, np.linalg.norm(u_nh - sol1.u, axis=1))
+    assert actual["prostate"] > 0.05                   # x1 is linear by the switch, yet differs by this much
+    for r in ("domain", "prostate", "bladder", "rectum"):
+        if actual[r] == 0.0:                           # a wall whose nodes are all prescribed
+            assert est[r] == 0.0
+        else:
+            assert 0.7 <= est[r] / actual[r] <= 1.3, (r, est[r], actual[r])
+    path = build_case(sc, tmp_path, progress=False)
+    st = BundleReader(path).stats
+    crit = st["model_criteria"]
+    assert st["model"] == "neo-hookean" and crit["linear_p99_principal_strain"] > crit["strain_threshold"]
+    assert st["min_det_jacobian"] > 0 and not st["folding"]
+    assert st["nonlinear_solve"]["relative_residual"] <= 1e-8
+    assert st["prostate_mean_displacement_mm"] > st["linear_field"]["prostate_mean_displacement_mm"]
+    with h5py.File(path) as f:
+        assert f["mesh/displacement"].attrs["model"] == "neo-hookean"
+        nodes, tets, u = f["mesh/nodes"][()], f["mesh/tets"][()], f["mesh/displacement"][()]
+        mat = f["mesh/material"][()]
+    # equilibrium of the shipped field by the DESIGN.md force V0 P grad N_i, at free, unloaded nodes
+    lam, mu = lame_per_element(type("M", (), {"material": mat})(), sc.materials)
+    fint = NeoHookean(nodes, tets, lam, mu).internal_force(NeoHookean(nodes, tets, lam, mu).state(u)).reshape(-1, 3)
+    with h5py.File(path) as f:
+        fixed = f["mesh/constrained"][()]
+    free = np.setdiff1d(np.arange(len(nodes)), fixed)
+    assert np.linalg.norm(fint[free]) <= 1e-8 * np.linalg.norm(fint[fixed])
+
+
+def test_folded_field_is_never_written(tmp_path):
+    from dataclasses import replace
+
+    from solver.bundle import read_bundle, write_bundle
+
+    from .test_bundle_scoring import affine_case
+    case = affine_case()
+    fold = np.zeros((4, 3))
+    fold[1, 0] = -2.0                      # vertex 1 pushed through the opposite face: det F = -1
+    with pytest.raises(FoldedFieldError, match="never written as truth"):
+        write_bundle(tmp_path / "test" / "fold.h5", replace(case, mesh_displacement=fold))
+    assert not (tmp_path / "test" / "fold.h5").exists() and not list((tmp_path / "test").glob("*.tmp"))
+    ok = write_bundle(tmp_path / "test" / "ok.h5", replace(case, mesh_model="neo-hookean"))
+    assert read_bundle(ok).mesh_model == "neo-hookean"
+
+
+def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch):
+    """exp2's bladder pressure forced through the neo-Hookean path (threshold lowered): the load
+    follows the deformed lumen surface, equilibrium holds with that load, and
+    the two models' relative difference shrinks in proportion to the load."""
+    from solver import modelswitch
+    from solver.anatomy import build_anatomy
+    from solver.levels import lame_per_element, solve_level
+    from solver.scene import GridSpec, MeshSettings, Scene
+
+    sc = Scene(case_id="nh-exp2", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
+               mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False),
+               load={"kind": "pressure", "bladder_pressure_kPa": -0.45})
+    sol = solve_level(sc, build_anatomy(sc), 2.0)
+    monkeypatch.setattr(modelswitch, "STRAIN_THRESHOLD", -1.0)
+    lam, mu = lame_per_element(sol.mesh, sc.materials)
+    out, st = modelswitch.apply_model(sol, lam, mu, sc.solver_settings())
+    assert st["model"] == "neo-hookean" and st["pressure_load"].startswith("follower")
+    m = sol.mesh
+    nh = NeoHookean(m.nodes, m.tets, lam, mu)
+    from solver.hyperelastic import follower_pressure
+    fe, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], -0.45)
+    R = (nh.internal_force(nh.state(out.u)) - fe).reshape(-1, 3)
+    free = np.setdiff1d(np.arange(len(m.nodes)), sol.bc.fixed_nodes)
+    assert np.linalg.norm(R[free]) <= 1e-8 * np.linalg.norm(fe)
+    rel = np.linalg.norm(out.u - sol.u) / np.linalg.norm(sol.u)
+    # a tenth of the pressure: the models' relative difference is first order in the load
+    anat = build_anatomy(sc)
+    small = solve_level(sc, anat, 2.0, load=sc.load.model_copy(update={"scale": 0.1}))
+    out_s, _ = modelswitch.apply_model(small, lam, mu, sc.solver_settings())
+    rel_s = np.linalg.norm(out_s.u - small.u) / np.linalg.norm(small.u)
+    assert 5.0 < rel / rel_s < 20.0, (rel, rel_s)
+
+
+def test_prescribed_data_that_folds_is_refused_before_newton():
+    """Every node of a box prescribed, one of them pushed through its neighbours: the data alone
+    fold elements no model can unfold, so the solve refuses at once with a clear error."""
+    p, t = jittered_box(n=4)
+    nh = NeoHookean(p, t, *fem.lame_parameters(30.0, 0.4))
+    g = np.zeros_like(p)
+    k = int(np.argmin(np.linalg.norm(p - 5.0, axis=1)))
+    g[k] = [8.0, 0.0, 0.0]
+    dofs = np.arange(p.size)
+    assert fem.min_jacobian(p, t, g).min() <= 0
+    with pytest.raises(FoldedFieldError, match="prescribed displacements alone fold"):
+        solve_neo_hookean(nh, dofs, g.ravel(), g)
