@@ -196,16 +196,28 @@ def default_out_dir() -> Path:
 
 def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
-    redraw its load (at most ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
+    or its drawn data fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw
+    its load (at most ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
 
     ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built so far; the
     caller adds this one.
     """
+    from .hyperelastic import FoldedFieldError
+    from .newton import NewtonError
     from .pipeline import simulate
 
+    unsolvable = []  # draws whose data no model solves without folding: redrawn like correlated ones
     for draw in range(MAX_REDRAWS + 1):
         cand = sc if draw == 0 else redrawn(sc, draw, secret)
-        case = simulate(cand, progress=False).case
+        try:
+            case = simulate(cand, progress=False).case
+        except (FoldedFieldError, NewtonError) as exc:
+            log.info("case %s (draw %d) cannot be solved without folding (%s): drawing its load again",
+                     sc.case_id, draw, type(exc).__name__)
+            unsolvable.append(f"draw {draw}: {exc}")
+            if draw == MAX_REDRAWS:
+                raise
+            continue
         corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
         worst = max(corr, key=corr.get) if corr else None
         if worst is None or corr[worst] <= MAX_CORRELATION:
@@ -213,7 +225,8 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
         log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw,
                  corr[worst], worst)
     case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "max_correlation_with": worst,
-                                  "max_correlation": corr[worst] if worst else None, "compared_with": len(corr)}
+                                  "max_correlation": corr[worst] if worst else None, "compared_with": len(corr),
+                                  "unsolvable_draws": unsolvable}
     if worst is not None and corr[worst] > MAX_CORRELATION:
         case.stats.setdefault("warnings", []).append(
             f"field correlates {corr[worst]:.3f} with {worst} after {MAX_REDRAWS} redraws")
@@ -261,7 +274,10 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
     secret, source = resolve_secret(out_dir / f"{name}-test", force)
     log.info("hidden split %s-test: secret %s", name, source)
     scenes = split_scenes(name, "train") + split_scenes(name, "test", secret)
-    built, skipped, failed = [], [], []
+    from .hyperelastic import FoldedFieldError
+    from .newton import NewtonError
+
+    built, skipped, failed, beyond = [], [], [], []
     accepted: dict = {}  # case id -> (forward, valid) of the suite's cases so far (both splits)
     t0 = time.perf_counter()
     for sc in tqdm(scenes, desc=name, unit="case", disable=not progress):
@@ -273,6 +289,16 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
         t = time.perf_counter()
         try:
             _build_one(sc, out_dir, secret, accepted)
+        except (FoldedFieldError, NewtonError) as exc:
+            if not _is_upper_ladder_rung(sc):
+                log.exception("case %s failed", sc.case_id)
+                failed.append({"case_id": sc.case_id, "error": f"{type(exc).__name__}: {exc}"})
+                continue
+            # The ladder ends where the model stops being honest: a rung whose every drawn load folds
+            # elements that no model can unfold is left out, and the summary says so and why.
+            log.warning("case %s left out: past where the model is honest (%s)", sc.case_id, type(exc).__name__)
+            beyond.append({"case_id": sc.case_id, "reason": f"{type(exc).__name__}: {exc}"})
+            continue
         except Exception as exc:  # keep building the rest; report it
             log.exception("case %s failed", sc.case_id)
             failed.append({"case_id": sc.case_id, "error": f"{type(exc).__name__}: {exc}"})
@@ -280,7 +306,13 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
         built.append({"case_id": sc.case_id, "path": str(path), "time_s": time.perf_counter() - t})
     return {"suite": name, "out": str(out_dir), "suites": sorted({sc.suite for sc in scenes}),
             "n_cases": len(scenes), "built": built, "secret_source": source,
-            "skipped": skipped, "failed": failed, "time_s": time.perf_counter() - t0}
+            "skipped": skipped, "failed": failed, "beyond_model": beyond, "time_s": time.perf_counter() - t0}
+
+
+def _is_upper_ladder_rung(sc: Scene) -> bool:
+    """A stability-ladder case above the nominal magnitude (x2, x4): the rungs that may pass the model's limit."""
+    tags = sc.tags or {}
+    return str(sc.case_id).rsplit("-", 1)[-1].startswith("x") and float(tags.get("ladder_scale", 1.0)) > 1.0
 
 
 def build_suite_command(args) -> int:
@@ -298,4 +330,6 @@ def build_suite_command(args) -> int:
               f"hidden split's secret: {res['secret_source']})")
         for f in res["failed"]:
             print(f"failed: {f['case_id']}: {f['error']}")
+        for f in res["beyond_model"]:
+            print(f"left out (past where the model is honest): {f['case_id']}: {f['reason']}")
     return 1 if res["failed"] else 0
