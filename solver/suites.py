@@ -290,7 +290,7 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
         try:
             _build_one(sc, out_dir, secret, accepted)
         except (FoldedFieldError, NewtonError) as exc:
-            if not _is_upper_ladder_rung(sc):
+            if not is_upper_ladder_rung(sc):
                 log.exception("case %s failed", sc.case_id)
                 failed.append({"case_id": sc.case_id, "error": f"{type(exc).__name__}: {exc}"})
                 continue
@@ -309,7 +309,7 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
             "skipped": skipped, "failed": failed, "beyond_model": beyond, "time_s": time.perf_counter() - t0}
 
 
-def _is_upper_ladder_rung(sc: Scene) -> bool:
+def is_upper_ladder_rung(sc: Scene) -> bool:
     """A stability-ladder case above the nominal magnitude (x2, x4): the rungs that may pass the model's limit."""
     tags = sc.tags or {}
     return str(sc.case_id).rsplit("-", 1)[-1].startswith("x") and float(tags.get("ladder_scale", 1.0)) > 1.0

@@ -30,8 +30,15 @@ def fields():
     assert [(s.anatomy, s.load, s.seed) for s in scenes] == \
         [(s.anatomy, s.load, s.seed) for s in suites.split_scenes("pelvis-quick", "train")]
     out, accepted = {}, {}
+    from solver.hyperelastic import FoldedFieldError
+    from solver.newton import NewtonError
+
     for sc in scenes:
-        case, used = suites.simulate_independent(sc, None, accepted)
+        try:
+            case, used = suites.simulate_independent(sc, None, accepted)
+        except (FoldedFieldError, NewtonError):
+            assert suites.is_upper_ladder_rung(sc), sc.case_id  # as build_suite: only upper rungs may drop out
+            continue
         accepted[used.case_id] = (case.forward, case.valid)
         out[used.case_id] = case
     return out
