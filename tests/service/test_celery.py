@@ -5,6 +5,7 @@ fails the tests instead of skipping them.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
@@ -121,28 +122,32 @@ def test_submit_is_scored_by_a_celery_worker(fresh_db, data_dir, redis_env, tmp_
 
 
 def test_worker_killed_mid_task_is_scored_exactly_once_after_restart(fresh_db, data_dir, redis_env, tmp_path):
-    """The upload is a FIFO, so the first worker blocks inside the task (claimed, mid-read)
-    until it is SIGKILLed: a real lost worker, deterministically."""
+    """The first worker is held inside the task (claimed, its scores not yet written: PostgreSQL's
+    scores table locked, or SQLite's write lock taken once it claimed) until it is SIGKILLed: a real
+    lost worker, deterministically. (Uploads that are FIFOs are refused outright since the ingest
+    hardening, so they can no longer hold a worker.)"""
+    from .procs import scores_locked, sqlite_write_locked
+
     url, factory = fresh_db
     case = write_case(data_dir)
     register(factory, case)
     sid = add_submission(factory, _settings(data_dir, url, redis_env), "affine-1", truth_inverse(case))
-    stored = data_dir / _sub(factory, sid).file_path
-    real = stored.with_suffix(".real")
-    shutil.move(stored, real)
-    os.mkfifo(stored)
     r, prefix, queue = redis_env["redis"], redis_env["prefix"], redis_env["queue"]
 
     log_a, log_b = tmp_path / "worker-a.log", tmp_path / "worker-b.log"
-    with celery_worker(redis_env, data_dir, url, log_a) as a:  # its start-up sweep publishes the queued row
-        wait_for(lambda: _sub(factory, sid).status == "scoring", timeout=30)
-        os.killpg(a.pid, signal.SIGKILL)
-        a.wait()
+    pg = url.startswith("postgresql")
+    with contextlib.ExitStack() as held:
+        if pg:
+            held.enter_context(scores_locked(url))
+        with celery_worker(redis_env, data_dir, url, log_a) as a:  # its start-up sweep publishes the queued row
+            if not pg:
+                assert held.enter_context(sqlite_write_locked(url.split("sqlite:///", 1)[1], sid))
+            wait_for(lambda: _sub(factory, sid).status == "scoring", timeout=30)
+            os.killpg(a.pid, signal.SIGKILL)
+            a.wait()
     sub = _sub(factory, sid)
     assert sub.status == "scoring" and sub.attempts == 1  # lost mid-task
     assert r.hlen(prefix + "unacked") == 1  # acks_late: the message was not acknowledged
-    os.unlink(stored)
-    shutil.move(real, stored)
 
     with celery_worker(redis_env, data_dir, url, log_b):
         wait_for(lambda: _sub(factory, sid).status in ("scored", "failed"), timeout=30)

@@ -57,7 +57,9 @@ def test_no_two_cases_correlate_above_threshold(fields):
     corr = {(i, j): suites.field_correlation(fields[i].forward, fields[i].valid, fields[j].forward, fields[j].valid)
             for i, j in itertools.combinations(sorted(fields), 2)}
     worst = max(corr, key=corr.get)
-    assert len(fields) == 15 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
+    # 15 scenes; at most the upper ladder rungs past the model's limit drop out (the fixture checks which)
+    assert 12 <= len(fields) <= 15 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
+    assert {"tiny-c00-exp1", "tiny-c01-exp2", "tiny-c02-exp1"} <= set(fields)
     for case in fields.values():  # what each case records about it
         ind = case.stats["independence"]
         assert ind["threshold"] == MAX_CORRELATION and ind["redraws"] <= suites.MAX_REDRAWS
