@@ -28,7 +28,7 @@ def _case(quick: bool, tag: str):
     from solver.anatomy import build_anatomy
     from solver.suites import suite_scenes
     suite = "pelvis-quick" if quick else "pelvis-v1"
-    scene = {s.case_id: s for s in suite_scenes(suite)}[f"{suite}-s0-{tag}"]
+    scene = {s.case_id: s for s in suite_scenes(suite)}[f"{suite}-c00-{tag}"]
     return scene, build_anatomy(scene)
 
 
