@@ -36,14 +36,17 @@ def estimate_against_finer(scene, anat) -> dict:
     """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
     from solver.levels import (elastic_mask, field_difference, level_estimates, sample_solution, solve_level,
                                solve_with_level_selection)
+    from solver.loads import day2_targets
+
     t0 = time.perf_counter()
-    sel = solve_with_level_selection(scene, anat)
+    targets = day2_targets(scene)  # a match load's day-2 label map (None for other loads)
+    sel = solve_with_level_selection(scene, anat, target_labels=targets)
     rep = sel.report
     h = rep["chosen_fine_voxels"]
     est = next(e for e in rep["levels"] if e["fine_voxels"] == h)["region_estimates_mm"]
     shipped = sample_solution(sel.solution, anat.grid)
     uniform = scene.model_copy(update={"mesh": scene.mesh.model_copy(update={"subvoxel_margin_mm": None})})
-    finer_sol = solve_level(uniform, anat, h / 2.0)
+    finer_sol = solve_level(uniform, anat, h / 2.0, targets)
     finer = sample_solution(finer_sol, anat.grid)
     diff = field_difference(shipped, finer, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
     ratio = {r: diff[r]["mean"] / est[r] for r in est if r in diff and est[r] > 0}
@@ -64,11 +67,13 @@ def estimate_against_finer(scene, anat) -> dict:
 
 def box_at_levels(scene, anat, sel, shipped) -> dict:
     """Box sensitivity (region means, mm) at the shipped and at the coarsest level."""
+    from solver.loads import day2_targets
     from solver.uncertainty import box_sensitivity
     t0 = time.perf_counter()
     h = sel.report["chosen_fine_voxels"]
-    at_shipped = box_sensitivity(scene, anat, h, shipped)
-    at_coarse = box_sensitivity(scene, anat, sel.coarsest_voxels, sel.coarsest)
+    targets = day2_targets(scene)
+    at_shipped = box_sensitivity(scene, anat, h, shipped, target_labels=targets)
+    at_coarse = box_sensitivity(scene, anat, sel.coarsest_voxels, sel.coarsest, target_labels=targets)
     tol = scene.discretization_tol_mm
     mean = {k: {r: v["mean"] for r, v in b["regions"].items()} for k, b in (("shipped", at_shipped),
                                                                                ("coarsest", at_coarse))}
