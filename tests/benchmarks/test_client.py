@@ -1,28 +1,20 @@
 """`physreg submit` end to end: a real `physreg serve` subprocess, a token from `physreg admin`,
 uploads over HTTP through the participant client."""
 import json
-import os
 import re
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from tests.service.browser import live_server
 from solver.bundle import BundleReader, write_bundle
 from tests.solver.test_bundle_scoring import affine_case
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _cli(env, *args, check=True):
@@ -51,29 +43,10 @@ def server(tmp_path_factory):
     case.scene = {"suite": "clienttest", "case_id": "client-1", "split": "train", "visibility": "public",
                   "load": {"kind": "surface", "scale": 1.0}}
     bundle = write_bundle(data / "cases" / "clienttest" / "client-1.h5", case)
-    port = _free_port()
-    env = {**os.environ, "PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{data}/physreg.db",
-           "PHYSREG_BROKER_URL": "", "PHYSREG_EMBEDDED_MODE": "thread"}
-    proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--no-demo", "--port", str(port)],
-                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    try:
-        t_end = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, "physreg serve exited"
-            assert time.monotonic() < t_end, "physreg serve never answered /healthz"
-            time.sleep(0.2)
+    with live_server(data, {"PHYSREG_EMBEDDED_MODE": "thread"}) as (url, env):
         out = _cli(env, "admin", "create-team", "clientlab").stdout
         token = re.search(r"prb_\S+", out).group(0)
         yield {"url": url, "env": env, "token": token, "bundle": bundle, "tmp": data}
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
 
 
 def test_submit_exact_inverse_scores_the_recorded_floor(server, tmp_path):
