@@ -7,10 +7,9 @@ export PHYSREG_DATA_DIR
 
 .PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability
 
+# docker/install.sh is also the image's install step (docker/Dockerfile), so the two cannot drift
 $(BIN)/physreg: pyproject.toml
-	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+	PY=$(PY) sh docker/install.sh $(VENV) dev
 	touch $(BIN)/physreg
 
 setup: $(BIN)/physreg
