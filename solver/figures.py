@@ -1,5 +1,8 @@
 """Figures of a case as the paper shows them (Fig. 2, Fig. 3): orthogonal slices with organ contours.
 
+:func:`error_magnitude` is the scorer's ε map itself (``solver.fields.composition_residual``
+with the arguments :func:`solver.scoring.score_field` uses), so a figure shows what was scored.
+
 Arrays follow DESIGN.md: scalar volumes ``(Z, Y, X)``. Slices go through the prostate's centroid
 (the volume centre when there is none). Pixels keep their physical aspect ratio (``grid.spacing``).
 Matplotlib's Agg backend writes PNG; nothing here needs a display.
@@ -16,6 +19,7 @@ from .grid import Grid
 CONTOUR_ORGANS = ("prostate", "bladder", "rectum", "bone")
 COLOURS = {"prostate": "#e41a1c", "bladder": "#377eb8", "rectum": "#4daf4a", "bone": "#ffff33"}
 VIEWS = ("axial", "coronal", "sagittal")
+NOT_SCORED = "#c8c8c8"  # NaN pixels of a panel (outside the validity mask)
 
 
 @dataclass
@@ -71,7 +75,8 @@ def render_panels(panels: list[Panel], grid: Grid, labels_table: dict[int, str],
         for ax, view in zip(row, VIEWS):
             # axial: anterior (low y in LPS) up; coronal/sagittal: superior (high z) up
             origin = "upper" if view == "axial" else "lower"
-            im = ax.imshow(_cut(panel.volume, view, centre), cmap=panel.cmap, vmin=panel.vmin, vmax=panel.vmax,
+            cmap = matplotlib.colormaps[panel.cmap].with_extremes(bad=NOT_SCORED)  # NaN: outside the scored domain
+            im = ax.imshow(_cut(panel.volume, view, centre), cmap=cmap, vmin=panel.vmin, vmax=panel.vmax,
                            extent=_extent(grid, view), origin=origin, interpolation="nearest")
             if panel.labels is not None:
                 lab = _cut(panel.labels, view, centre)
@@ -99,6 +104,31 @@ def render_panels(panels: list[Panel], grid: Grid, labels_table: dict[int, str],
     plt.close(fig)
     tmp.replace(out)
     return out
+
+
+def error_magnitude(forward: np.ndarray, inverse: np.ndarray, grid: Grid, field: np.ndarray,
+                    convention: str = "inverse") -> np.ndarray:
+    """|ε| (Z, Y, X) in mm at reference-grid voxels, as scored: |u(x) + ŵ(x + u(x))| (inverse) or
+    |v̂(x) + w(x + v̂(x))| (forward); ``field`` canonical (Z, Y, X, 3), mm, LPS, on ``grid``."""
+    from .fields import composition_residual, norm
+    from .scoring import CONVENTIONS
+
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
+    u = np.asarray(forward, np.float64)
+    f = np.asarray(field, np.float64)
+    resid = composition_residual(u, grid, f, grid) if convention == "inverse" else \
+        composition_residual(f, grid, inverse, grid)  # as score_field passes it (float32 from the bundle)
+    return norm(resid)
+
+
+def error_panel(error_mm: np.ndarray, valid: np.ndarray, reference_labels: np.ndarray, title: str) -> Panel:
+    """The Fig. 3 row: |ε| (Z, Y, X) in mm inside the validity mask (NaN, not drawn, elsewhere), scaled to
+    its 99th percentile there, with the reference labels' contours."""
+    shown = np.where(valid, error_mm, np.nan)
+    top = float(np.nanpercentile(shown, 99)) if np.isfinite(shown).any() else 1.0
+    return Panel(title, shown, 0.0, top if top > 0 else 1.0, cmap="inferno", labels=reference_labels,
+                 colorbar="|ε_abs| [mm]")
 
 
 def case_panels(reference_image: np.ndarray, deformed_image: np.ndarray, reference_labels: np.ndarray,

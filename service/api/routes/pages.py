@@ -1,44 +1,97 @@
-"""Minimal HTML pages: the suite index and a leaderboard table (the JSON API is the real interface)."""
+"""HTML pages: the home page (what is measured, the suites), the how-to guide, and a suite's leaderboard."""
 from __future__ import annotations
 
 from html import escape
+from pathlib import Path
 from urllib.parse import urlencode
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import HTMLResponse
 from sqlalchemy import select
 from sqlalchemy.orm import selectinload
 
 from ... import leaderboard as lb
-from ...models import Suite
+from ...models import Method, Suite
 from .. import svg
 from ..deps import ApiError, SessionDep
-from ..html import page
+from ..html import html_errors, page
+from . import method_pages
 
 router = APIRouter(tags=["pages"], include_in_schema=False)
+router.include_router(method_pages.router)  # /methods/{id}: included here, so the app's router list stays as it is
+HOWTO = "docs/howto.md"  # the one source of the guide: rendered at /howto, linked from the README
 
-STYLE = ("body{font-family:system-ui,sans-serif;margin:2rem;max-width:70rem}table{border-collapse:collapse}"
-         "td,th{padding:.3rem .8rem;border-bottom:1px solid #ddd;text-align:right}td:nth-child(2),th:nth-child(2),"
-         "td:nth-child(3),th:nth-child(3){text-align:left}tr.perfect{color:#666;font-style:italic}")
-
-
-def _page(title: str, body: str) -> HTMLResponse:
-    return HTMLResponse(f"<!doctype html><html><head><meta charset='utf-8'><title>{escape(title)}</title>"
-                        f"<style>{STYLE}</style></head><body>{body}</body></html>")
+PAPER = ("<p>PhysReg Bench implements the validation method of Lee, Lin and Foskey, <i>Physically-Based "
+         "Validation of Deformable Medical Image Registration</i>, MICCAI 2008:</p><ol class='method'>"
+         "<li>A male pelvis (prostate, bladder, rectum, bones, soft tissue, fat) is meshed and simulated as linear "
+         "elastic bodies (finite elements; neo-Hookean where strains get large).</li>"
+         "<li>Loads on bladder and rectum (a new filling, a pressure) move the prostate through the tissue only; "
+         "the FEM solution is the true displacement d.</li>"
+         "<li>d deforms the reference CT into a deformed CT, with its own noise.</li>"
+         "<li>A registration method registers the deformed image back to the reference and returns its field "
+         "d̂'.</li>"
+         "<li>Its error is the composition ε(x) = |d̂'(d(x)) − x| in mm (and ε/|d| relative), reported per organ: "
+         "what the method got wrong about where tissue went, not how similar the images look.</li></ol>")
 
 
 def _runtime(v: float | None) -> str:
     return "" if v is None else f"{v:.1f}"
 
 
+def _uncertainty(session, suite: str) -> str:
+    try:
+        b = lb.build(session, lb.Query(suite=suite, region="prostate", metric="eps_abs"))
+    except lb.LeaderboardError:
+        return ""
+    u = b.get("truth_uncertainty_mm")
+    return "" if u is None else f"{u:.3g} mm"
+
+
 @router.get("/", response_class=HTMLResponse)
 def index(session: SessionDep):
-    items = "".join(
-        f"<li><a href='/leaderboard/{escape(s.name)}'>{escape(s.name)}</a> — {len(s.cases)} case(s), "
-        f"{escape(s.visibility)}</li>"
-        for s in session.scalars(select(Suite).options(selectinload(Suite.cases)).order_by(Suite.name)))
-    return _page("PhysReg Bench", "<h1>PhysReg Bench</h1><p>Registration accuracy against FEM ground truth. "
-                 "API docs: <a href='/docs'>/docs</a>.</p><ul>" + (items or "<li>no suite yet</li>") + "</ul>")
+    """What the benchmark measures, its suites, and how to submit."""
+    rows = []
+    for s in session.scalars(select(Suite).options(selectinload(Suite.cases)).order_by(Suite.name)):
+        public = sum(c.visibility == "public" for c in s.cases)
+        vis = s.visibility + (" (released)" if s.visibility == "hidden" and s.released else "")
+        rows.append(f"<tr><td class='l'><a href='/leaderboard/{escape(s.name)}'>{escape(s.name)}</a></td>"
+                    f"<td class='l'>{escape(s.description)}</td><td>{len(s.cases)}</td><td>{public}</td>"
+                    f"<td>{len(s.cases) - public}</td><td class='l'>{escape(vis)}</td>"
+                    f"<td>{escape(_uncertainty(session, s.name))}</td></tr>")
+    suites = ("<table class='suites'><thead><tr><th class='l'>suite</th><th class='l'>description</th><th>cases</th>"
+              "<th>public</th><th>hidden</th><th class='l'>visibility</th><th>truth uncertainty (prostate)</th></tr>"
+              "</thead><tbody>" + "".join(rows) + "</tbody></table>") if rows else "<p>No suite yet.</p>"
+    body = ("<h1>PhysReg Bench</h1><p>An open benchmark of deformable image registration whose ground truth "
+            "comes from physics, not from image similarity.</p><h2>What it measures</h2>" + PAPER +
+            "<h2>Suites</h2><p>Each suite has a leaderboard. A public suite serves its images and its truth's "
+            "statistics; a hidden suite (<code>NAME-test</code>) never serves its truth, and its per-case scores stay "
+            "private until it is released. Differences smaller than the truth uncertainty are not significant.</p>"
+            + suites + "<h2>How to submit</h2><p>Download a case's <code>reference.nii.gz</code> and "
+            "<code>deformed.nii.gz</code>, register with fixed = deformed and moving = reference, upload the "
+            "displacement field. The <a href='/howto'>guide</a> shows it for SimpleITK, elastix, ANTs, "
+            "VoxelMorph/MONAI and NiftyReg; the API is at <a href='/docs'>/docs</a>.</p>")
+    return page("PhysReg Bench", body)
+
+
+def _howto_path() -> Path | None:
+    for root in (Path(__file__).resolve().parents[3], Path.cwd()):
+        if (root / HOWTO).is_file():
+            return root / HOWTO
+    return None
+
+
+@router.get("/howto", response_class=HTMLResponse)
+@html_errors
+def howto(request: Request):
+    """The "How to submit" guide, rendered from docs/howto.md."""
+    from markdown_it import MarkdownIt
+
+    path = _howto_path()
+    if path is None:
+        raise ApiError(404, "no_guide", f"{HOWTO} is not installed beside the service",
+                       "run from a checkout of the repository (the guide is docs/howto.md)")
+    html = MarkdownIt("commonmark", {"html": False}).enable("table").render(path.read_text(encoding="utf-8"))
+    return page("How to submit", f"<article class='howto'>{html}</article>")
 
 
 REGION_ORDER = ("prostate", "periprostatic", "moving", "bladder", "rectum", "domain")
@@ -118,8 +171,23 @@ document.querySelectorAll('form.picker select').forEach(function (s) {
 </script>"""
 
 
+def _method_ids(session, rows: list[dict]) -> dict[tuple[str, str], int]:
+    """(team, method name) -> method id, for the board's links to /methods/{id}."""
+    q = select(Method).options(selectinload(Method.team))
+    names = {r["method"] for r in rows if r["kind"] == "method"}
+    return {(m.team.name, m.name): m.id for m in session.scalars(q.where(Method.name.in_(names)))} if names else {}
+
+
+def _method_cell(r: dict, ids: dict) -> str:
+    mid = ids.get((r["team"], r["method"])) if r["kind"] == "method" else None
+    name = escape(r["method"])
+    link = f"<a href='/methods/{mid}'>{name}</a>" if mid else name
+    return f"<td class='l'>{link}</td>"
+
+
 @router.get("/leaderboard/{suite}", response_class=HTMLResponse)
-def leaderboard_page(suite: str, session: SessionDep, region: str = "prostate", metric: str = "eps_abs",
+@html_errors
+def leaderboard_page(suite: str, session: SessionDep, request: Request, region: str = "prostate", metric: str = "eps_abs",
                      stat: str = Query("mean", pattern="^(mean|std|median|p95|max)$")):
     """One table, a column per region (prostate first), with the speed and stability charts."""
     from solver.scoring import METRICS
@@ -135,9 +203,10 @@ def leaderboard_page(suite: str, session: SessionDep, region: str = "prostate", 
     by = {name: {_key(r): r for r in b["rows"]} for name, b in {**cols, **extra}.items() if b is not None}
     head = ["rank", "method", "team"] + [f"{escape(r)}" for r in regions] + list(extra) + ["cases", "runtime s"]
     body = []
+    ids = _method_ids(session, main["rows"])
     for r in main["rows"]:
         k = _key(r)
-        cells = [f"<td data-v='{r['rank'] or ''}'>{r['rank'] or ''}</td>", f"<td class='l'>{escape(r['method'])}</td>",
+        cells = [f"<td data-v='{r['rank'] or ''}'>{r['rank'] or ''}</td>", _method_cell(r, ids),
                  f"<td class='l'>{escape(r['team'] or '')}</td>"]
         cells += [_cell(by.get(c, {}).get(k)) for c in regions] + [_cell(by.get(c, {}).get(k)) for c in extra]
         cells.append(f"<td data-v='{r['cases_scored']}'>{r['cases_scored']}/{main['n_cases']}</td>")
