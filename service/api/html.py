@@ -20,7 +20,8 @@ STYLE = ("body{font-family:system-ui,sans-serif;margin:2rem;max-width:72rem;colo
          "text-align:right}th{background:#f4f4f4}td.l,th.l{text-align:left}tr.perfect,tr.identity{color:#666;"
          "font-style:italic}.warn{background:#fff4e5;border-left:4px solid #f0a020;padding:.4rem .8rem;margin:.4rem 0}"
          "nav a{margin-right:1rem}img{max-width:100%}code{background:#f4f4f4;padding:0 .2rem}"
-         "pre{background:#f6f6f6;padding:.6rem .8rem;overflow-x:auto;border-radius:4px}pre code{background:none}"
+         "pre{background:#f6f6f6;padding:.6rem .8rem;overflow-x:auto;border-radius:4px}pre code{background:none;padding:0}"
+         ".howto td,.howto th{text-align:left}"
          "tr.case-start td{border-top:2px solid #999}.muted{color:#666}")
 NAV = ("<nav><a href='/'>PhysReg Bench</a><a href='/howto'>How to submit</a>"
        "<a href='/docs'>API docs</a></nav>")

@@ -107,3 +107,71 @@ def test_unknown_region_and_context_metric_on_the_page(scored):
     assert r.status_code == 422 and r.json()["error"]["code"] == "unknown_region"
     board = httpx.get(f"{url}/api/v1/leaderboard", params={"suite": "webs", "metric": "truth_disp"}).json()
     assert board["ranked"] is False and all(row["rank"] is None for row in board["rows"])
+
+
+def test_home_page_lists_the_suites(scored):
+    url, _ = scored
+    with browser() as new_page:
+        p = new_page(url)
+        p.page.goto(url + "/")
+        suites = httpx.get(f"{url}/api/v1/suites").json()
+        names = p.page.locator("table.suites tbody tr td:nth-child(1)").all_inner_texts()
+        assert names == sorted(s["name"] for s in suites)
+        counts = p.page.locator("table.suites tbody tr td:nth-child(3)").all_inner_texts()
+        assert counts == [str(s["n_cases"]) for s in sorted(suites, key=lambda s: s["name"])]
+        assert "Lee, Lin and Foskey" in p.page.inner_text("body")
+        p.screenshot("home")
+        p.page.click("table.suites a[href='/leaderboard/webs']")
+        p.page.wait_for_url(re.compile(r"/leaderboard/webs$"))
+        assert p.errors == []
+
+
+def test_method_page_rows_match_the_api(scored):
+    url, _ = scored
+    mid = next(m["id"] for m in httpx.get(f"{url}/api/v1/methods").json() if m["name"] == "half")
+    api = httpx.get(f"{url}/api/v1/methods/{mid}").json()
+    with browser() as new_page:
+        p = new_page(url)
+        p.page.goto(f"{url}/leaderboard/webs")
+        p.page.click("table.board a:text-is('half')")  # the board links each method to its page
+        p.page.wait_for_url(re.compile(rf"/methods/{mid}$"))
+        rows = p.page.locator("table.method-scores tbody tr").evaluate_all(
+            "trs => trs.map(tr => Array.from(tr.cells).map(td => td.innerText))")
+        want = []
+        for c in api["cases"]:
+            regions = [r for r in ("prostate", "periprostatic", "moving", "bladder", "rectum", "domain")
+                       if r in c["scores"]] + sorted(r for r in c["scores"] if r not in
+                                                     ("prostate", "periprostatic", "moving", "bladder", "rectum",
+                                                      "domain"))
+            for i, region in enumerate(regions):
+                e = c["scores"][region]["eps_abs"]
+                want.append([c["case_id"] if i == 0 else "", region, f"{e['mean']:.3f}", f"{e['std']:.3f}"])
+        assert [r[:4] for r in rows] == want and len(want) >= 3 * len(SCALES)
+        assert rows[0][1] == "prostate"
+        history = p.page.locator("table.history tbody tr").count()
+        assert history == len(api["history"]) == len(SCALES)
+        p.screenshot("method")
+        assert p.errors == []
+
+
+def test_case_page_draws_the_error_map_of_a_chosen_submission(scored):
+    url, ids = scored
+    with browser() as new_page:
+        p = new_page(url)
+        p.page.goto(f"{url}/cases/pub-2")
+        sid = ids[-2]  # the "half" field on pub-2
+        p.page.select_option("form.error-picker select", str(sid))
+        p.page.wait_for_url(re.compile(rf"submission={sid}"))
+        p.page.wait_for_function("Array.from(document.images).every(i => i.complete && i.naturalWidth > 0)",
+                                 timeout=60_000)
+        assert p.page.evaluate("document.querySelector('img.error-map').naturalWidth") > 600
+        p.screenshot("case-error-map")
+        p.page.goto(f"{url}/cases/hid-0")
+        assert p.page.locator("form.error-picker").count() == 0
+        p.page.goto(f"{url}/howto")
+        assert p.page.locator("h1").inner_text() == "How to submit"
+        assert p.page.locator("pre code.language-python").count() >= 6
+        p.screenshot("howto")
+        assert p.errors == []
+        r = p.page.goto(f"{url}/methods/999999")  # a browser gets an HTML 404, not JSON
+        assert r.status == 404 and "unknown_method" in p.page.inner_text("body")
