@@ -117,6 +117,7 @@ def _error_section(session, c, submission: int | None) -> str:
 @router.get("/cases/{case_id}")
 @html_errors
 def case_page(case_id: CaseIdPath, session: SessionDep, request: Request, submission: int | None = SubmissionQuery):
+    """Metadata, files, Fig. 2 slices and (with ``?submission=ID``) that submission's error map."""
     c = get_case_or_404(session, case_id)
     visible = truth_visible(c)
     g = c.grid
@@ -157,6 +158,7 @@ def case_figure_png(case_id: CaseIdPath, session: SessionDep, settings: Settings
 @router.get("/cases/{case_id}/error.png", response_class=FileResponse)
 def error_png(case_id: CaseIdPath, session: SessionDep, settings: SettingsDep,
               submission: int = Query(..., ge=1, le=MAX_ID)):
+    """PNG of a scored submission's |ε_abs| map; public cases only."""
     sub = _scored_submission(session, get_case_or_404(session, case_id), submission)
     return FileResponse(error_figure(sub, settings), media_type="image/png")
 

@@ -61,6 +61,7 @@ def _history(d: MethodDetail) -> str:
 @router.get("/methods/{method_id}")
 @html_errors
 def method_page(method_id: MethodIdPath, session: SessionDep, request: Request):
+    """Description, declared parameters, per-case scores (prostate first) and history of one method."""
     d = method_detail(session, method_id)
     suites = sorted({c.suite for c in d.cases} | {h.suite for h in d.history})
     boards = " · ".join(f"<a href='/leaderboard/{escape(s)}'>{escape(s)}</a>" for s in suites) or "none yet"

@@ -116,4 +116,5 @@ def list_methods(session: SessionDep):
 @router.get("/{method_id}", response_model=MethodDetail, responses={404: {"model": ErrorResponse}},
             summary="One method: description, parameters, per-case scores and submission history")
 def get_method(method_id: MethodIdPath, session: SessionDep):
+    """One method's detail (:class:`MethodDetail`)."""
     return method_detail(session, method_id)
