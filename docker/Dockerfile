@@ -23,6 +23,7 @@ WORKDIR /app
 COPY --from=builder /opt/venv /opt/venv
 COPY alembic.ini ./
 COPY alembic ./alembic
+COPY docs ./docs
 COPY --chmod=0755 docker/entrypoint.sh ./docker/entrypoint.sh
 USER 10001:10001
 VOLUME ["/data"]

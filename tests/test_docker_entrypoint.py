@@ -173,6 +173,8 @@ def _serve(stack) -> subprocess.Popen:
     assert ready.status_code == 200, ready.text
     assert ready.json()["checks"] == {"database": "ok", "broker": "ok", "data_dir": "ok"}
     assert _entry(stack, "healthcheck", timeout=30).returncode == 0
+    guide = _get(stack, "/howto")  # docs/ is in the runtime's COPY set: the guide is served from the image
+    assert guide.status_code == 200 and "How to submit" in guide.text, guide.text[:300]
     return api
 
 
