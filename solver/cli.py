@@ -1,11 +1,34 @@
-"""The solver's ``physreg`` sub-commands: ``build``, ``build-suite`` and ``verify`` (plug-in, see physreg.cli)."""
+"""The solver's ``physreg`` sub-commands: ``build``, ``build-suite``, ``build-worker`` and ``verify`` (plug-in, see
+physreg.cli)."""
 from __future__ import annotations
+
+import sys
 
 
 def _build_suite(args) -> int:
     from .suites import build_suite_command
 
-    return build_suite_command(args)
+    if not args.distributed:
+        return build_suite_command(args)
+    from .build_coordinator import build_suite_distributed
+    from .distributed import BrokerMissingError, configure
+
+    try:
+        configure()
+    except BrokerMissingError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
+    return build_suite_command(args, builder=build_suite_distributed)
+
+
+def _build_worker(args) -> int:
+    from .distributed import BrokerMissingError, run_worker
+
+    try:
+        return run_worker(concurrency=args.concurrency, hostname=args.hostname)
+    except BrokerMissingError as exc:
+        sys.stderr.write(f"error: {exc}\n")
+        return 2
 
 
 def _build(args) -> int:
@@ -27,7 +50,14 @@ def register(sub) -> None:
     s.add_argument("--out", default=None, help="output folder (default <DATA_DIR>/cases)")
     s.add_argument("--force", action="store_true", help="rebuild cases that already exist")
     s.add_argument("--json", action="store_true", help="print one JSON summary object")
+    s.add_argument("--distributed", action="store_true",
+                   help="one Celery task per case on PHYSREG_BROKER_URL, built by `physreg build-worker` processes")
     s.set_defaults(func=_build_suite)
+
+    s = sub.add_parser("build-worker", help="build cases of `build-suite --distributed` (Celery, PHYSREG_BROKER_URL)")
+    s.add_argument("--concurrency", type=int, default=1, help="cases built at once (1: solo pool)")
+    s.add_argument("--hostname", default=None, help="Celery node name (default build-<pid>@<host>)")
+    s.set_defaults(func=_build_worker)
 
     s = sub.add_parser("build", help="build one case from a scene file (YAML or JSON)")
     s.add_argument("scene")

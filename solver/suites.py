@@ -244,7 +244,9 @@ def _remember(accepted: dict, path: Path) -> None:
         log.warning("%s: unreadable, not compared for independence", path.name)
 
 
-def _build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict) -> Path:
+def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path: Path | None = None) -> Path:
+    """Simulate ``sc`` (load redrawn while it correlates with ``accepted``) and write its bundle atomically
+    to ``path`` (default ``<out_dir>/<suite>/<case_id>.h5``); ``accepted`` gains this case's field."""
     from .bundle import write_bundle
     from .pipeline import bundle_path
 
@@ -254,7 +256,7 @@ def _build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict) -> 
         case.suite_secret = secret
         # stats are copied into the service's database: no seed there (the scene keeps it, in the bundle)
         case.stats["anatomy"] = {k: v for k, v in (case.stats.get("anatomy") or {}).items() if k != "seed"}
-    path = write_bundle(bundle_path(out_dir, sc), case)
+    path = write_bundle(path or bundle_path(out_dir, sc), case)
     log.info("wrote %s (%.1f s, %d dof)", path, case.stats["timings"]["total"], case.stats["dof"])
     return path
 
@@ -288,7 +290,7 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
             continue
         t = time.perf_counter()
         try:
-            _build_one(sc, out_dir, secret, accepted)
+            build_one(sc, out_dir, secret, accepted)
         except (FoldedFieldError, NewtonError) as exc:
             if not is_upper_ladder_rung(sc):
                 log.exception("case %s failed", sc.case_id)
@@ -315,10 +317,11 @@ def is_upper_ladder_rung(sc: Scene) -> bool:
     return str(sc.case_id).rsplit("-", 1)[-1].startswith("x") and float(tags.get("ladder_scale", 1.0)) > 1.0
 
 
-def build_suite_command(args) -> int:
-    """``physreg build-suite NAME [--out DIR] [--force] [--json]``."""
+def build_suite_command(args, builder=None) -> int:
+    """``physreg build-suite NAME [--out DIR] [--force] [--json]``; ``builder`` (default :func:`build_suite`)
+    has its signature, e.g. ``build_coordinator.build_suite_distributed`` for ``--distributed``."""
     try:
-        res = build_suite(args.name, args.out, force=args.force, progress=True)
+        res = (builder or build_suite)(args.name, args.out, force=args.force, progress=True)
     except (KeyError, SuiteSecretError) as exc:
         sys.stderr.write(f"error: {exc.args[0]}\n")
         return 2
@@ -332,4 +335,6 @@ def build_suite_command(args) -> int:
             print(f"failed: {f['case_id']}: {f['error']}")
         for f in res["beyond_model"]:
             print(f"left out (past where the model is honest): {f['case_id']}: {f['reason']}")
+        for suite, path in sorted(res.get("manifests", {}).items()):
+            print(f"registered {suite}: {path}")
     return 1 if res["failed"] else 0

@@ -1,0 +1,156 @@
+"""The coordinator of ``physreg build-suite NAME --distributed`` (the queue and its workers: solver.distributed).
+
+It publishes one task per case that is not built yet, takes the results in suite order, checks each
+staged bundle (it opens, it is the case asked for, its truth field is independent of the earlier
+cases: else that case is built again against them), renames the staged bundles into place, and
+writes each suite's manifest once every case is there and readable. The summary has the keys of
+``suites.build_suite``'s, plus ``manifests``, ``workers`` and ``temp_files``.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+from . import distributed as d
+
+log = logging.getLogger(__name__)
+
+
+def _job(name: str, spec: dict, sc, out_arg: str | None, compare_with=None) -> dict:
+    return {"name": name, "spec": spec, "split": sc.split, "suite": sc.suite, "case_id": sc.case_id,
+            "out": out_arg, "compare_with": compare_with}
+
+
+def _send(app, job: dict):
+    return app.send_task(d.TASK_NAME, args=[job], queue=d.queue_name())
+
+
+def _wait(result, poll_s: float = 0.5) -> dict:
+    """The task's status dict; an exception the task raised becomes a ``failed`` one."""
+    out = result.get(propagate=False, interval=poll_s)
+    if isinstance(out, dict):
+        return out
+    return {"status": "failed", "error": f"{type(out).__name__}: {out}"}
+
+
+def _patch_independence(staged: Path, corr: dict, worst) -> None:
+    """Record in a staged bundle's stats what the coordinator compared it with (as the local build records)."""
+    import h5py
+
+    with h5py.File(staged, "r+") as f:
+        stats = json.loads(f.attrs["stats"])
+        stats.setdefault("independence", {}).update(
+            {"max_correlation_with": worst, "max_correlation": corr[worst] if worst else None,
+             "compared_with": len(corr)})
+        f.attrs["stats"] = json.dumps(stats, sort_keys=True)
+
+
+def _check(staged: Path, cid: str, accepted: dict):
+    """(forward, valid), {earlier case: correlation}, the most correlated one, of a staged bundle."""
+    from .suites import field_correlation
+
+    f, v = d.truth_of(staged, cid)
+    corr = {other: field_correlation(f, v, of, ov) for other, (of, ov) in accepted.items()}
+    return (f, v), corr, (max(corr, key=corr.get) if corr else None)
+
+
+def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) -> dict:
+    """Wait for every case in suite order, rebuilding a correlated one against the earlier cases."""
+    from tqdm import tqdm
+
+    from .bundle import BundleError
+    from .pipeline import bundle_path
+    from .suites import MAX_CORRELATION
+
+    accepted, order = {}, []  # case id -> (forward, valid); [{"suite", "case_id"}] in suite order
+    r = {"built": [], "failed": [], "beyond_model": [], "workers": set(), "rebuilt_for_independence": []}
+    for sc in tqdm(scenes, desc=f"{name} (distributed)", unit="case", disable=not progress):
+        cid, final = sc.case_id, bundle_path(out, sc)
+        ref = {"suite": sc.suite, "case_id": cid}
+        if cid in skipped:
+            try:
+                accepted[cid] = d.truth_of(final, cid)
+                order.append(ref)
+            except (BundleError, OSError, KeyError) as exc:
+                r["failed"].append({"case_id": cid, "error": f"existing bundle unreadable ({exc}); rebuild with --force"})
+            continue
+        res = _wait(pending[cid])
+        if res["status"] == "built":
+            try:
+                fv, corr, worst = _check(d.staged_path(final), cid, accepted)
+                if worst is not None and corr[worst] > MAX_CORRELATION:
+                    log.info("case %s correlates %.3f with %s: built again against the %d earlier cases",
+                             cid, corr[worst], worst, len(order))
+                    r["rebuilt_for_independence"].append(cid)
+                    res = _wait(_send(app, _job(name, spec, sc, out_arg, compare_with=list(order))))
+                    if res["status"] == "built":
+                        fv = d.truth_of(d.staged_path(final), cid)
+                else:
+                    _patch_independence(d.staged_path(final), corr, worst)
+            except (BundleError, OSError, KeyError) as exc:
+                res = {**res, "status": "failed", "error": f"staged bundle unreadable: {exc}"}
+        r["workers"].add(f"{res.get('host')}:{res.get('pid')}")
+        if res["status"] == "built":
+            accepted[cid] = fv
+            order.append(ref)
+            r["built"].append({"case_id": cid, "path": str(final), "time_s": res.get("time_s"),
+                               "worker": f"{res.get('host')}:{res.get('pid')}"})
+        elif res["status"] == "beyond_model":
+            r["beyond_model"].append({"case_id": cid, "reason": res.get("error")})
+        else:
+            r["failed"].append({"case_id": cid, "error": res.get("error")})
+    r["workers"] = sorted(r["workers"])
+    return r
+
+
+def build_suite_distributed(name: str, out_dir: str | Path | None = None, force: bool = False,
+                            progress: bool = True) -> dict:
+    """Build suite ``name`` (both splits) on the build workers into ``out_dir/<suite>/<case_id>.h5``.
+
+    As ``suites.build_suite``: existing bundles are skipped unless ``force``; the summary names where
+    the hidden split's secret came from, never the secret. Raises ``distributed.BrokerMissingError``
+    without ``PHYSREG_BROKER_URL``, ``KeyError`` for an unknown suite.
+    """
+    from . import suites
+    from .pipeline import bundle_path
+
+    if name not in suites.SUITES:
+        raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(suites.SUITES))}")
+    app = d.configure()
+    out = Path(out_dir).resolve() if out_dir else suites.default_out_dir()
+    out_arg = str(out) if out_dir else None  # None: each worker's own <PHYSREG_DATA_DIR>/cases (its mount)
+    secret, source = suites.resolve_secret(out / f"{name}-test", force)
+    log.info("hidden split %s-test: secret %s", name, source)
+    scenes = suites.split_scenes(name, "train") + suites.split_scenes(name, "test", secret)
+    spec = d.spec_to_json(suites.SUITES[name])
+    secret_file = d.write_secret(out, name, secret) if any(sc.split == "test" for sc in scenes) else None
+    t0 = time.perf_counter()
+    try:
+        skipped = {sc.case_id for sc in scenes if bundle_path(out, sc).exists() and not force}
+        pending = {sc.case_id: _send(app, _job(name, spec, sc, out_arg)) for sc in scenes if sc.case_id not in skipped}
+        log.info("%s: %d case task(s) sent to queue %s, %d skipped (exist)", name, len(pending), d.queue_name(),
+                 len(skipped))
+        r = _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress)
+    finally:
+        if secret_file is not None:
+            secret_file.unlink(missing_ok=True)
+    for b in r["built"]:
+        os.replace(d.staged_path(Path(b["path"])), b["path"])
+    suite_names = sorted({sc.suite for sc in scenes})
+    manifests = {}
+    if not r["failed"]:
+        for s in suite_names:
+            ids = [sc.case_id for sc in scenes if sc.suite == s and not any(
+                x["case_id"] == sc.case_id for x in r["beyond_model"])]
+            left = [x["case_id"] for x in r["beyond_model"] if x["case_id"] in {sc.case_id for sc in scenes
+                                                                               if sc.suite == s}]
+            manifests[s] = str(d.write_manifest(out / s, s, ids, left))
+    return {"suite": name, "out": str(out), "suites": suite_names, "n_cases": len(scenes), "built": r["built"],
+            "secret_source": source, "skipped": [sc.case_id for sc in scenes if sc.case_id in skipped],
+            "failed": r["failed"], "beyond_model": r["beyond_model"], "time_s": time.perf_counter() - t0,
+            "distributed": True, "queue": d.queue_name(), "workers": r["workers"], "manifests": manifests,
+            "rebuilt_for_independence": r["rebuilt_for_independence"],
+            "temp_files": d.sweep_temp([out / s for s in suite_names])}

@@ -1,0 +1,168 @@
+"""``build-suite --distributed`` on the real Redis with real ``physreg build-worker`` processes.
+
+A tiny suite (one anatomy per split, no ladder, one 4 mm mesh level: 4 cases) is built by two
+workers; one is SIGKILLed while it holds a bundle's temporary file open (mid-write). The case is
+built again by the other worker, the half-written file is never registered (not a ``*.h5``, not in
+the manifest), each suite's manifest lists exactly the bundles present, and a public case equals
+the one the local build makes. Redis db 8, a queue and key prefix of its own.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from solver import suites
+from solver.bundle import BundleReader
+from solver.scene import GridSpec, MeshSettings
+
+REDIS_URL = "redis://127.0.0.1:6379/8"
+REPO = Path(__file__).resolve().parents[2]
+TINY = suites.SuiteSpec(grid=GridSpec(size=(40, 30, 36), spacing=(4.0, 4.0, 4.0)),
+                        mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
+                        n_train=1, n_test=1, ladder=())
+VT_S = 30.0  # visibility timeout: the killed worker's unacked case goes to the other one after this
+
+
+@pytest.fixture()
+def broker(monkeypatch):
+    import redis
+
+    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
+    try:
+        client.ping()
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("CI"):
+            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
+        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
+    tag = f"physreg-build-test-{uuid.uuid4().hex[:10]}"
+    env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_BUILD_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
+           "PHYSREG_BUILD_VISIBILITY_TIMEOUT_S": str(VT_S), "PHYSREG_CELERY_RESTORE_INTERVAL_S": "1"}
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.setitem(suites.SUITES, "tiny", TINY)
+    monkeypatch.delenv(suites.SECRET_ENV, raising=False)
+    try:
+        yield {"env": env, "redis": client, "tag": tag}
+    finally:
+        for key in client.scan_iter(match=f"*{tag}*"):
+            client.delete(key)
+        client.close()
+
+
+def start_worker(env: dict, log_path: Path) -> subprocess.Popen:
+    with open(log_path, "ab") as log:
+        return subprocess.Popen([sys.executable, "-m", "physreg", "build-worker"], cwd=REPO,
+                                env={**os.environ, **env}, stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+
+def holds_temp_bundle(pid: int) -> bool:
+    """True while process ``pid`` has a write_bundle temporary file (``*.h5.tmp``) open."""
+    try:
+        return any(os.readlink(f"/proc/{pid}/fd/{fd}").endswith(".h5.tmp") for fd in os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return False
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def test_killed_worker_case_is_rebuilt_and_registered_once(broker, tmp_path):
+    from solver.build_coordinator import build_suite_distributed
+
+    out = tmp_path / "cases"
+    env = {**broker["env"], "PHYSREG_DATA_DIR": str(tmp_path)}
+    logs = [tmp_path / "worker-a.log", tmp_path / "worker-b.log"]
+    workers = [start_worker(env, p) for p in logs]
+    result: dict = {}
+    coord = threading.Thread(target=lambda: result.update(build_suite_distributed("tiny", out, progress=False)))
+    try:
+        coord.start()
+        victim, t_end = None, time.monotonic() + 900
+        while victim is None and coord.is_alive() and time.monotonic() < t_end:
+            victim = next((w for w in workers if holds_temp_bundle(w.pid)), None)
+            time.sleep(0.002)
+        assert victim is not None, "no worker was ever seen writing a bundle"
+        os.kill(victim.pid, signal.SIGKILL)  # mid-write: its temporary file stays behind, half written
+        victim.wait()
+        half_written = sorted(p.name for p in out.rglob("*.h5.tmp"))
+        coord.join(900)
+        assert not coord.is_alive(), "the distributed build did not finish"
+    finally:
+        for w in workers:
+            stop(w)
+    assert half_written, "the killed writer left no temporary file"
+    assert not result["failed"] and len(result["built"]) == result["n_cases"] == 4, result
+
+    # every case is present once, readable, and is what each suite's manifest lists; nothing staged is left
+    for suite in ("tiny", "tiny-test"):
+        manifest = json.loads((out / suite / "manifest.json").read_text())
+        on_disk = sorted(p.name for p in (out / suite).glob("*.h5"))
+        assert [c["file"] for c in manifest["cases"]] == on_disk and len(on_disk) == 2
+        for c in manifest["cases"]:
+            with BundleReader(out / suite / c["file"]) as b:
+                assert b.case_id == c["case_id"] and b.suite == suite
+    assert not list(out.rglob("*.staged")) and not list(out.rglob(".build-secret"))
+    assert not any(name.endswith(".h5") for name in half_written)  # the service registers *.h5 only
+
+    # the killed worker's case was started by it and built again by the other worker
+    texts = [p.read_text(errors="replace") for p in logs]
+    killed = texts[workers.index(victim)]
+    other = texts[1 - workers.index(victim)]
+    started = [line.split("building case ")[1].split()[0] for line in killed.splitlines() if "building case " in line]
+    assert started, killed[-2000:]
+    assert f"built case {started[-1]} " not in killed and f"built case {started[-1]} " in other
+    survivor = next(w for w in workers if w is not victim)
+    assert next(b["worker"] for b in result["built"] if b["case_id"] == started[-1]).endswith(f":{survivor.pid}")
+
+    # each case records the cases before it in suite order as compared with, as the local build does
+    order = [sc.case_id for sc in suites.split_scenes("tiny", "train")] + ["tiny-test-c00-exp1", "tiny-test-c00-exp2"]
+    for k, cid in enumerate(order):
+        with BundleReader(out / cid.rsplit("-c00", 1)[0] / f"{cid}.h5") as b:
+            assert b.stats["independence"]["compared_with"] == k, cid
+
+    # the hidden split's secret is in its bundles only: not in the broker's keys and values, nor a worker's log
+    with BundleReader(out / "tiny-test" / "tiny-test-c00-exp1.h5") as b:
+        secret = b.load().suite_secret
+    assert secret and all(secret not in t for t in texts)
+    for key in broker["redis"].scan_iter(match=f"*{broker['tag']}*"):
+        kind = broker["redis"].type(key)
+        if kind == b"string":
+            assert secret.encode() not in broker["redis"].get(key)
+
+    # the cases are the local build's: the first public case, built here in this process, is the same field
+    local = suites.build_one(suites.split_scenes("tiny", "train")[0], tmp_path / "local", None, {})
+    with BundleReader(local) as a, BundleReader(out / "tiny" / "tiny-c00-exp1.h5") as b:
+        assert np.array_equal(a.array("truth/forward"), b.array("truth/forward"))
+        assert a.stats["independence"]["compared_with"] == b.stats["independence"]["compared_with"] == 0
+
+
+def test_worker_refuses_another_definition_of_the_suite(monkeypatch):
+    """A task whose suite spec differs from the worker's own definition (another code version) is refused."""
+    from solver import distributed
+
+    monkeypatch.setitem(suites.SUITES, "tiny", TINY)
+    spec = distributed.spec_to_json(TINY)
+    distributed.register_spec("tiny", spec)  # the same definition: accepted
+    with pytest.raises(ValueError, match="differs"):
+        distributed.register_spec("tiny", {**spec, "n_train": 2})
+    monkeypatch.delitem(suites.SUITES, "tiny")
+    distributed.register_spec("tiny", spec)  # unknown here: taken from the task
+    assert distributed.spec_to_json(suites.SUITES["tiny"]) == spec
