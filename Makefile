@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PHYSREG_DATA_DIR ?= ./data
 export PHYSREG_DATA_DIR
 
-.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability
+.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability scale-out
 
 $(BIN)/physreg: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -50,6 +50,10 @@ fluid-speed: setup
 # faults injected, mixed load at a fresh and a grown database, inputs tried -> RELIABILITY.md (about 10 min)
 reliability: setup
 	$(BIN)/python -m benchmarks.reliability --out RELIABILITY.md
+
+# 2 Celery workers + API on PostgreSQL/Redis: exactly-once, 1 vs 2 workers, build-suite --distributed 1 vs 2
+scale-out: setup
+	$(BIN)/python -m benchmarks.scale_out $(ARGS)
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -107,12 +107,13 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
 
 
 def build_suite_distributed(name: str, out_dir: str | Path | None = None, force: bool = False,
-                            progress: bool = True) -> dict:
+                            progress: bool = True, only: list[str] | None = None) -> dict:
     """Build suite ``name`` (both splits) on the build workers into ``out_dir/<suite>/<case_id>.h5``.
 
     As ``suites.build_suite``: existing bundles are skipped unless ``force``; the summary names where
     the hidden split's secret came from, never the secret. Raises ``distributed.BrokerMissingError``
-    without ``PHYSREG_BROKER_URL``, ``KeyError`` for an unknown suite.
+    without ``PHYSREG_BROKER_URL``, ``KeyError`` for an unknown suite. ``only``: build these case ids alone
+    (compared with each other only; a subset writes no manifest), as benchmarks do.
     """
     from . import suites
     from .pipeline import bundle_path
@@ -125,6 +126,11 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
     secret, source = suites.resolve_secret(out / f"{name}-test", force)
     log.info("hidden split %s-test: secret %s", name, source)
     scenes = suites.split_scenes(name, "train") + suites.split_scenes(name, "test", secret)
+    if only is not None:
+        unknown = set(only) - {sc.case_id for sc in scenes}
+        if unknown:
+            raise KeyError(f"suite {name!r} has no case {sorted(unknown)[0]!r}")
+        scenes = [sc for sc in scenes if sc.case_id in set(only)]
     spec = d.spec_to_json(suites.SUITES[name])
     secret_file = d.write_secret(out, name, secret) if any(sc.split == "test" for sc in scenes) else None
     t0 = time.perf_counter()
@@ -141,7 +147,7 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
         os.replace(d.staged_path(Path(b["path"])), b["path"])
     suite_names = sorted({sc.suite for sc in scenes})
     manifests = {}
-    if not r["failed"]:
+    if not r["failed"] and only is None:
         for s in suite_names:
             ids = [sc.case_id for sc in scenes if sc.suite == s and not any(
                 x["case_id"] == sc.case_id for x in r["beyond_model"])]

@@ -166,3 +166,20 @@ def test_worker_refuses_another_definition_of_the_suite(monkeypatch):
     monkeypatch.delitem(suites.SUITES, "tiny")
     distributed.register_spec("tiny", spec)  # unknown here: taken from the task
     assert distributed.spec_to_json(suites.SUITES["tiny"]) == spec
+
+
+def test_distributed_without_a_broker_is_refused_and_builds_nothing(tmp_path):
+    """``--distributed`` with no ``PHYSREG_BROKER_URL``: exit 2, a message naming the variable, no file written."""
+    env = {**os.environ, "PHYSREG_BROKER_URL": "", "PHYSREG_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "physreg", "build-suite", "pelvis-quick", "--distributed"], cwd=REPO,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "PHYSREG_BROKER_URL" in r.stderr
+    assert not any(tmp_path.rglob("*"))
+
+
+def test_unknown_case_of_a_subset_is_refused(broker, tmp_path):
+    from solver.build_coordinator import build_suite_distributed
+
+    with pytest.raises(KeyError, match="tiny-c07-exp1"):
+        build_suite_distributed("tiny", tmp_path, only=["tiny-c00-exp1", "tiny-c07-exp1"], progress=False)
+    assert not list(tmp_path.rglob("*.h5*")) and not list(tmp_path.rglob(".build-secret"))
