@@ -120,7 +120,7 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
 
     if name not in suites.SUITES:
         raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(suites.SUITES))}")
-    app = d.configure()
+    app = d.client_app()
     out = Path(out_dir).resolve() if out_dir else suites.default_out_dir()
     out_arg = str(out) if out_dir else None  # None: each worker's own <PHYSREG_DATA_DIR>/cases (its mount)
     secret, source = suites.resolve_secret(out / f"{name}-test", force)
@@ -143,6 +143,7 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
     finally:
         if secret_file is not None:
             secret_file.unlink(missing_ok=True)
+        app.close()
     for b in r["built"]:
         os.replace(d.staged_path(Path(b["path"])), b["path"])
     suite_names = sorted({sc.suite for sc in scenes})

@@ -11,10 +11,10 @@ def _build_suite(args) -> int:
     if not args.distributed:
         return build_suite_command(args)
     from .build_coordinator import build_suite_distributed
-    from .distributed import BrokerMissingError, configure
+    from .distributed import BrokerMissingError, settings
 
     try:
-        configure()
+        settings()
     except BrokerMissingError as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

@@ -58,15 +58,15 @@ def queue_name() -> str:
     return os.environ.get("PHYSREG_BUILD_QUEUE") or DEFAULT_QUEUE
 
 
-def configure() -> Celery:
-    """The build app configured from the environment (broker, queue, key prefix, visibility timeout)."""
+def settings() -> dict:
+    """Celery settings of the build queue, from the environment (broker, queue, key prefix, visibility timeout)."""
     url = os.environ.get("PHYSREG_BROKER_URL")
     if not url:
         raise BrokerMissingError("--distributed needs a broker: set PHYSREG_BROKER_URL (e.g. redis://host:6379/0)")
     prefix = os.environ.get("PHYSREG_CELERY_KEY_PREFIX", "")
     vt = float(os.environ.get("PHYSREG_BUILD_VISIBILITY_TIMEOUT_S") or 4 * 3600)
     restore = float(os.environ.get("PHYSREG_CELERY_RESTORE_INTERVAL_S") or 10)
-    app.conf.update(
+    return dict(
         broker_url=url, result_backend=url, broker_connection_retry_on_startup=True,
         broker_transport_options={"visibility_timeout": vt, "global_keyprefix": prefix,
                                   "unacked_restore_interval": restore},
@@ -75,7 +75,20 @@ def configure() -> Celery:
         task_serializer="json", result_serializer="json", accept_content=["json"],
         worker_prefetch_multiplier=1, worker_hijack_root_logger=False,
         worker_cancel_long_running_tasks_on_connection_loss=True)
+
+
+def configure() -> Celery:
+    """The worker's app (it holds the task) configured from the environment."""
+    app.conf.update(settings())
     return app
+
+
+def client_app() -> Celery:
+    """A fresh app for one coordinator run: its connections follow the environment of now (an app caches
+    its broker and backend connections, so reconfiguring one in place would publish with the old ones)."""
+    client = Celery("physreg-build-client", set_as_current=False)
+    client.conf.update(settings())
+    return client
 
 
 app = Celery("physreg-build", set_as_current=False)

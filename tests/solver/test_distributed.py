@@ -183,3 +183,21 @@ def test_unknown_case_of_a_subset_is_refused(broker, tmp_path):
     with pytest.raises(KeyError, match="tiny-c07-exp1"):
         build_suite_distributed("tiny", tmp_path, only=["tiny-c00-exp1", "tiny-c07-exp1"], progress=False)
     assert not list(tmp_path.rglob("*.h5*")) and not list(tmp_path.rglob(".build-secret"))
+
+
+def test_each_build_publishes_with_the_environment_of_its_start(broker, monkeypatch):
+    """Two coordinator runs in one process with different key prefixes: the second run's task lands under
+    its own prefix (an app reconfigured in place would reuse the first run's connection and prefix)."""
+    from solver import distributed
+
+    r, seen = broker["redis"], []
+    for k in range(2):
+        prefix = f"{broker['tag']}-run{k}:"
+        monkeypatch.setenv("PHYSREG_CELERY_KEY_PREFIX", prefix)
+        app = distributed.client_app()
+        try:
+            app.send_task(distributed.TASK_NAME, args=[{}], queue=distributed.queue_name())
+        finally:
+            app.close()
+        seen.append(sorted(key.decode() for key in r.scan_iter(match=f"{prefix}*")))
+    assert all(any(key.endswith(distributed.queue_name()) for key in keys) for keys in seen), seen
