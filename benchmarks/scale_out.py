@@ -166,9 +166,10 @@ def scoring_phase(n_workers: int, n_subs: int, size, args, tmp: Path, backlog: b
     scored = [f for f in final.values() if f.get("status") == "scored"]
     start = min(datetime.fromisoformat(f["started_at"]) for f in scored) if scored else None
     end = max(datetime.fromisoformat(f["finished_at"]) for f in scored) if scored else None
-    span = (end - start).total_seconds() if scored else float("nan")
-    return {"workers": n_workers, "backlog": backlog, "submissions": n_subs, "voxels": int(np.prod(size)), "upload_wall_s": upload_s,
-            "scoring_span_s": span, "scores_per_s": len(scored) / span if scored and span > 0 else None,
+    span = (end - start).total_seconds() if scored else None
+    return {"workers": n_workers, "backlog": backlog, "submissions": n_subs, "voxels": int(np.prod(size)),
+            "upload_wall_s": upload_s, "scoring_span_s": span,
+            "scores_per_s": len(scored) / span if scored and span else None,
             "check": check, "loadavg_start": load0, "loadavg_end": _load()}
 
 
@@ -205,7 +206,10 @@ def build_phase(n_workers: int, args, tmp: Path, secret: str) -> dict:
             w.stop()
         _drop_keys(args.redis_url, tag)
         for k, v in saved.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     return {"workers": n_workers, "cases": names, "wall_s": wall, "built": len(res["built"]),
             "failed": res["failed"], "beyond_model": [b["case_id"] for b in res["beyond_model"]],
             "case_s": {b["case_id"]: round(b["time_s"], 1) for b in res["built"]},

@@ -75,7 +75,8 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
                 accepted[cid] = d.truth_of(final, cid)
                 order.append(ref)
             except (BundleError, OSError, KeyError) as exc:
-                r["failed"].append({"case_id": cid, "error": f"existing bundle unreadable ({exc}); rebuild with --force"})
+                r["failed"].append({"case_id": cid,
+                                    "error": f"existing bundle unreadable ({exc}); rebuild with --force"})
             continue
         res = _wait(pending[cid])
         if res["status"] == "built":
