@@ -133,6 +133,7 @@ def scoring_phase(n_workers: int, n_subs: int, size, args, tmp: Path, backlog: b
     with PgDatabase(args.pg_admin_url) as db:
         env = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": db.url, "PHYSREG_SUBMISSIONS_PER_DAY": "0",
                "PHYSREG_TEAM_SUBMISSIONS_PER_DAY": "0", "PHYSREG_ACCESS_LOG": "0", "PHYSREG_MAX_QUEUED": "0",
+               "PHYSREG_REPUBLISH_AFTER_S": str(args.republish_after_s),
                **_celery_env(args.redis_url, tag)}
         token = cli(env, "admin", "create-team", "scaleout").splitlines()[-1]
         workers = [Proc(["worker"], env, root / f"worker-{k}.log") for k in range(n_workers)]
@@ -235,6 +236,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--only", choices=["scoring", "build"], default=None)
     p.add_argument("--redis-url", default=os.environ.get("PHYSREG_BENCH_REDIS_URL", REDIS_URL))
     p.add_argument("--pg-admin-url", default=os.environ.get("PHYSREG_BENCH_PG_ADMIN_URL", PG_ADMIN))
+    p.add_argument("--republish-after-s", type=float, default=600.0,
+                   help="workers' sweep republishes rows queued longer than this; the service's 10 s default "
+                        "republishes a whole backlog at each worker start (duplicate deliveries, refused, but not free)")
     p.add_argument("--timeout-s", type=float, default=1800.0, help="bound on each scoring phase's wait")
     p.add_argument("--out", default="results/scale_out.json")
     args = p.parse_args(argv)
