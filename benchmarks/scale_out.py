@@ -7,7 +7,9 @@
     (region, metric), the same count for all, ``attempts`` = 1, and the worker logs name it scored once.
 (b) throughput: N uploads queued first, then 1 worker started (then, afresh, 2); submissions per
     second from the first ``started_at`` to the last ``finished_at`` the API reports; the ratio.
-    Both runs are checked as (a) too.
+    Both runs are checked as (a) too. Each ``physreg worker`` start republishes every queued row
+    (service.worker's full sweep), so a backlog is delivered more than once: the claim refuses the
+    duplicates ("not claimable" in the log, counted), but they share the workers' time.
 (c) ``build-suite --distributed`` of ``--suite`` (its first ``--cases`` cases) with 1 build worker,
     then 2 (``physreg build-worker``), the same hidden secret both times; wall time and ratio.
     ``--suite tiny`` is a 1-anatomy 4 mm suite for smoke runs. pelvis-quick takes about 11 min
@@ -237,8 +239,9 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--redis-url", default=os.environ.get("PHYSREG_BENCH_REDIS_URL", REDIS_URL))
     p.add_argument("--pg-admin-url", default=os.environ.get("PHYSREG_BENCH_PG_ADMIN_URL", PG_ADMIN))
     p.add_argument("--republish-after-s", type=float, default=600.0,
-                   help="workers' sweep republishes rows queued longer than this; the service's 10 s default "
-                        "republishes a whole backlog at each worker start (duplicate deliveries, refused, but not free)")
+                   help="workers' periodic sweep republishes rows queued longer than this (service default 10 s); "
+                        "a worker's start republishes every queued row whatever this is: the duplicate deliveries "
+                        "are counted in each phase's check")
     p.add_argument("--timeout-s", type=float, default=1800.0, help="bound on each scoring phase's wait")
     p.add_argument("--out", default="results/scale_out.json")
     args = p.parse_args(argv)
