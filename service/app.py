@@ -81,9 +81,11 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
             worker.start()
             queue.register_local_worker(worker)
         app.state.worker = worker
+        dispatcher = queue.start_dispatcher(settings)  # broker mode: the outbox (service.outbox)
         try:
             yield
         finally:
+            queue.stop_dispatcher(dispatcher)
             if worker is not None:
                 queue.register_local_worker(None)
                 worker.stop()

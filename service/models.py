@@ -142,6 +142,8 @@ class Score(Base):
     median: Mapped[float | None] = mapped_column(Float, nullable=True)
     p95: Mapped[float | None] = mapped_column(Float, nullable=True)
     max: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # solver.scoring.METRIC_VERSION the row was computed with; 0: before versions were recorded
+    metric_version: Mapped[int] = mapped_column(Integer, server_default="0")
     submission: Mapped[Submission] = relationship(back_populates="scores")
 
 
@@ -163,3 +165,21 @@ class LatestScore(Base):
     median: Mapped[float | None] = mapped_column(Float, nullable=True)
     p95: Mapped[float | None] = mapped_column(Float, nullable=True)
     max: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class OutboxEntry(Base):
+    """An intent to publish a submission's scoring task, written in the transaction that queues it.
+
+    Broker mode only (service.outbox): a dispatcher publishes pending entries and deletes them; while
+    the broker is down they wait here, with their attempts, backoff and last error.
+    """
+    __tablename__ = "outbox"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    submission_id: Mapped[int] = mapped_column(ForeignKey("submissions.id", ondelete="CASCADE"), index=True)
+    reason: Mapped[str] = mapped_column(String(16), default="upload")  # upload | rescore
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow, index=True)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    next_attempt_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)  # backoff after a failure
+    claimed_until: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)  # a dispatcher is sending it
+    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    submission: Mapped[Submission] = relationship()

@@ -20,6 +20,8 @@ Delivery guarantees:
   (:mod:`service.heartbeat`), are requeued, and rows queued longer than
   ``PHYSREG_REPUBLISH_AFTER_S`` are published again, so nothing is lost even if Redis is wiped
   or was down when the upload was accepted.
+- The API does not publish from the upload: it commits an outbox entry with the submission, and
+  its dispatcher publishes it (:mod:`service.outbox`), so an upload never waits on the broker.
 """
 from __future__ import annotations
 
@@ -54,6 +56,12 @@ class CelerySettings(BaseSettings):
     restore_interval_s: float = Field(10.0, gt=0, description="how often a worker restores unacked messages")
     connect_timeout_s: float = Field(1.0, gt=0, description="broker connect timeout: a publish to a broker "
                                      "that is down fails this fast (the row stays queued for the sweep)")
+    outbox_interval_s: float = Field(1.0, gt=0, description="the API's outbox dispatcher looks for pending "
+                                     "entries this often (and at once after each upload)")
+    outbox_batch: int = Field(100, ge=1, description="entries one dispatch pass publishes at most")
+    outbox_backoff_s: float = Field(0.5, gt=0, description="first wait after a failed publish; doubles each time")
+    outbox_backoff_max_s: float = Field(30.0, gt=0, description="cap of that wait: the longest an entry waits "
+                                        "after the broker is back")
 
 
 def _transient_errors() -> tuple[type[BaseException], ...]:
@@ -141,6 +149,8 @@ def _fresh_runtime_in_child(**_) -> None:
 def _drop_connections(app: Celery) -> None:
     """Broker connections made under an earlier configuration keep its transport options (key
     prefix): drop them so the next publish connects anew (as Celery itself does after a fork)."""
+    from kombu import pools
+
     pool = app._pool
     if pool is not None:
         pool.force_close_all()
@@ -148,6 +158,9 @@ def _drop_connections(app: Celery) -> None:
     amqp = app.__dict__.get("amqp")
     if amqp is not None:
         amqp._producer_pool = None
+    # kombu's process-wide pools are keyed by broker URL and options: a configuration used before
+    # would get its closed pool back ("Acquire on closed pool"). Close and forget them all.
+    pools.reset()
 
 
 def expire_lease(session_factory, submission_id: int) -> None:
@@ -188,15 +201,16 @@ def score_submission(self, submission_id: int) -> None:
         raise self.retry(exc=exc, countdown=delay, max_retries=cs.max_retries)
 
 
-def enqueue_celery(submission_id: int) -> bool:
-    """Publish one scoring task (call after the submission's row is committed).
+def enqueue_celery(submission_id: int, task_id: str | None = None) -> bool:
+    """Publish one scoring task (call after the submission's row is committed); ``task_id`` names the
+    message in the workers' logs (the outbox passes one per entry).
 
     Returns False if the broker cannot be reached (after one immediate retry, each attempt bounded
     by the connect timeout): the row stays ``queued`` and a worker's sweep republishes it, so the
     upload is not lost."""
     cs = runtime().celery
     try:
-        score_submission.apply_async(args=[int(submission_id)], queue=cs.queue, retry=True,
+        score_submission.apply_async(args=[int(submission_id)], queue=cs.queue, retry=True, task_id=task_id,
                                      retry_policy={"max_retries": 1, "interval_start": 0.0,
                                                    "interval_step": 0.2, "interval_max": 0.2})
     except _transient_errors() as exc:

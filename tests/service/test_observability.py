@@ -20,7 +20,8 @@ from .conftest import add_submission, make_settings, register, write_case
 
 def test_readyz_ok_then_names_each_dependency_that_is_down(api, data_dir, db, tmp_path):
     r = api.client.get("/readyz")
-    assert r.status_code == 200 and r.json() == {"status": "ready", "checks": {"database": "ok", "data_dir": "ok"}}
+    assert r.status_code == 200 and r.json()["checks"] == {"database": "ok", "data_dir": "ok"}
+    assert r.json()["status"] == "ready" and r.json()["outbox"]["pending"] == 0
     not_a_dir = tmp_path / "file"
     not_a_dir.write_text("")
     bad = make_settings(not_a_dir / "data", api.settings.database_url, broker_url="redis://127.0.0.1:1/0")

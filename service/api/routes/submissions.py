@@ -16,6 +16,7 @@ from ...config import Settings
 from ...db import writing
 from ...ingest import Declared, IngestError, validate_submission
 from ...models import Submission
+from ...outbox import stage as stage_dispatch
 from ...queue import enqueue
 from ...schemas import ErrorResponse, SubmissionAccepted, SubmissionPublic
 from ...storage import FILE_FIELD, ReceivedUpload, commit_upload, receive_upload
@@ -114,6 +115,7 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
                          size_bytes=up.size, sha256=up.sha256, format=up.format, convention=form.declared.convention,
                          frame=form.declared.frame, units=form.declared.units, runtime_s=form.runtime_s)
         s.add(sub)
+        stage_dispatch(s, sub, settings)  # broker mode: the intent to publish, in this same transaction
         try:
             s.commit()
         except IntegrityError:  # a concurrent identical upload won the race
