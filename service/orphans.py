@@ -1,5 +1,8 @@
 """Leftovers of interrupted uploads: temp files under ``uploads/.tmp`` and stored files no row points at.
 
+Stored uploads are found and deleted through the data store (:mod:`service.blobs`); the temp files
+are the receiver's local spool, guarded by flocks, and stay plain files.
+
 :func:`clean_tmp` runs at service start; :func:`find_orphans` / :func:`remove_orphans` back the
 ``physreg admin orphans`` command. Both are re-exported by :mod:`service.storage`.
 """
@@ -86,50 +89,50 @@ class Orphans:
 def find_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
     """Orphans older than ``min_age_s`` (younger files may belong to an upload being committed right now).
 
-    Paths are absolute; the database is read through ``settings.database_url``."""
+    Read through the data store (service.blobs); paths are absolute local ones; the database is
+    read through ``settings.database_url``."""
     from sqlalchemy import select
 
+    from .blobs import UPLOADS, data_store
     from .db import make_engine, make_session_factory
     from .models import Submission
 
-    root = Path(settings.data_dir)
+    store = data_store(settings)
     engine = make_engine(settings.database_url)
     try:
         with make_session_factory(engine)() as s:
             known = {os.path.normpath(p) for p in s.scalars(select(Submission.file_path))}
     finally:
         engine.dispose()
-    now, stored, tmp = time.time(), [], []
-    uploads = Path(settings.uploads_dir)
-    if uploads.is_dir():
-        for p in uploads.rglob("*"):
-            if not p.is_file() or now - p.stat().st_mtime < min_age_s:
-                continue
-            if p.parent.name == TMP_DIR and p.parent.parent == uploads:
-                if not in_use(p):
-                    tmp.append(p)
-            elif os.path.normpath(p.relative_to(root).as_posix()) not in known:
-                stored.append(p)
-    size = 0
-    for p in stored + tmp:
-        try:
-            size += p.stat().st_size
-        except FileNotFoundError:
-            pass
+    now_ns, stored, tmp, size = time.time_ns(), [], [], 0
+    tmp_prefix = f"{UPLOADS}/{TMP_DIR}/"
+    for blob in store.list(UPLOADS + "/"):
+        if now_ns - blob.mtime_ns < min_age_s * 1e9:
+            continue
+        p = store.local_path(blob.key)
+        if blob.key.startswith(tmp_prefix) and "/" not in blob.key[len(tmp_prefix):]:
+            if not in_use(p):
+                tmp.append(p)
+                size += blob.size
+        elif os.path.normpath(blob.key) not in known:
+            stored.append(p)
+            size += blob.size
     return Orphans(sorted(stored), sorted(tmp), size)
 
 
 def remove_orphans(settings, min_age_s: float = 3600.0) -> Orphans:
-    """Delete what :func:`find_orphans` reports; returns what was removed."""
+    """Delete what :func:`find_orphans` reports (stored files through the data store; temp files only
+    when no receiver holds their lock); returns what was removed."""
+    from .blobs import data_store
+
+    store = data_store(settings)
     found = find_orphans(settings, min_age_s)
-    removed = []
-    for p in found.stored + found.tmp:
+    stored = [p for p in found.stored if store.delete(store.key_of(p))]
+    tmp = []
+    for p in found.tmp:
         try:
-            if p in found.stored:
-                p.unlink()
-                removed.append(p)
-            elif remove_if_unused(p):
-                removed.append(p)
+            if remove_if_unused(p):
+                tmp.append(p)
         except FileNotFoundError:
             pass
-    return Orphans([p for p in found.stored if p in removed], [p for p in found.tmp if p in removed], found.nbytes)
+    return Orphans(stored, tmp, found.nbytes)

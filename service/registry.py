@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 from . import crud
+from .blobs import CASES, data_store
 from .config import Settings
 from .db import make_engine, make_session_factory, writing
 
@@ -18,16 +20,24 @@ def register_cases(settings: Settings, paths=None) -> list[str]:
     factory = make_session_factory(engine)
     done = []
     try:
-        for root in paths or [settings.cases_dir]:
-            for p in crud.bundle_paths(root):
-                with writing(factory()) as s:
-                    try:
-                        case = crud.register_bundle(s, p)
-                        s.commit()
-                        done.append(case.case_id)
-                    except (BundleError, KeyError, ValueError, OSError) as exc:
-                        s.rollback()
-                        log.error("skipping %s: %s", p, exc)
+        for p in _bundles(settings, paths):
+            with writing(factory()) as s:
+                try:
+                    case = crud.register_bundle(s, p)
+                    s.commit()
+                    done.append(case.case_id)
+                except (BundleError, KeyError, ValueError, OSError) as exc:
+                    s.rollback()
+                    log.error("skipping %s: %s", p, exc)
     finally:
         engine.dispose()
     return done
+
+
+def _bundles(settings: Settings, paths) -> list[Path]:
+    """Local files of the bundles to register: the data store's ``cases/**.h5`` by default (service.blobs),
+    else every ``.h5`` under the given files or folders (imported in place)."""
+    if not paths:
+        store = data_store(settings)
+        return [store.local_path(b.key) for b in store.list(CASES + "/") if b.key.endswith(".h5")]
+    return [p for root in paths for p in crud.bundle_paths(root)]

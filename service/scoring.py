@@ -11,6 +11,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session, sessionmaker
 
 from . import crud
+from .blobs import data_store
 from .config import Settings
 from .db import writing
 from .models import Submission, utcnow
@@ -100,7 +101,9 @@ def process_submission(submission_id: int, session_factory: sessionmaker[Session
             log.info("submission %s not claimable (already done, leased elsewhere, or unknown)", submission_id)
             return
         sub = session.get(Submission, submission_id)
-        job = _Job(attempts=sub.attempts, case_id=sub.case.case_id, bundle=sub.case.path, path=settings.data_dir / sub.file_path,
+        store = data_store(settings)  # service.blobs: bundles and uploads through one interface
+        job = _Job(attempts=sub.attempts, case_id=sub.case.case_id, bundle=str(store.local_path(sub.case.path)),
+                   path=store.local_path(sub.file_path),
                    filename=sub.filename, convention=sub.convention, frame=sub.frame, units=sub.units,
                    public=sub.case.visibility == "public" and sub.case.suite.visibility == "public")
     # No transaction is open during the heavy part.

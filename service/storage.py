@@ -267,14 +267,16 @@ async def receive_upload(content_type: str, body: AsyncIterator[bytes], tmp_dir:
 
 
 def commit_upload(upload: ReceivedUpload, data_dir: Path, case_pk: int) -> Path:
-    """Atomic rename into ``uploads/<case pk>/<uuid><suffix>``; returns the path relative to data_dir."""
-    rel = Path("uploads") / str(case_pk) / f"{uuid.uuid4().hex}{suffix_of(upload.filename)}"
-    dst = data_dir / rel
+    """Atomic move into the data store at ``uploads/<case pk>/<uuid><suffix>`` (service.blobs);
+    returns that key as a path relative to data_dir."""
+    from .blobs import LocalStore
+
+    store = LocalStore(data_dir)
+    key = f"uploads/{case_pk}/{uuid.uuid4().hex}{suffix_of(upload.filename)}"
     try:
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(upload.path, dst)
+        store.write_atomic(key, upload.path)
     except OSError as exc:
         raise storage_error(exc) from None
-    upload.path = dst
+    upload.path = store.local_path(key)
     upload.release()
-    return rel
+    return Path(key)
