@@ -45,7 +45,8 @@ def register(sub) -> None:
                    help="Celery worker processes (default $PHYSREG_CELERY_CONCURRENCY or 1, the solo pool)")
     s.set_defaults(func=_worker)
 
-    s = sub.add_parser("admin", help="administration (create-team, import, release, orphans)")
+    s = sub.add_parser("admin", help="administration (create-team, import, release, orphans, dispatch, "
+                                      "rescore, export)")
     asub = s.add_subparsers(dest="admin_command", required=True)
     a = asub.add_parser("create-team", help="create a team and print its API token once")
     a.add_argument("name")
@@ -58,4 +59,18 @@ def register(sub) -> None:
                                         "temp files of interrupted uploads")
     a.add_argument("--remove", action="store_true", help="delete them (default: only report)")
     a.add_argument("--min-age-s", type=float, default=3600.0, help="only files older than this")
+    a = asub.add_parser("dispatch", help="publish the scoring tasks waiting in the outbox (broker mode) now")
+    a.add_argument("--limit", type=int, default=100, help="entries per pass")
+    a = asub.add_parser("rescore", help="re-score a method's submissions scored with an older metric version "
+                                        "(old scores stay until the new ones land)")
+    a.add_argument("--method", required=True, help="method id, TEAM/NAME, or a name only one team uses")
+    a.add_argument("--suite", default=None, help="only this suite's submissions")
+    a = asub.add_parser("export", help="write a suite's leaderboard as CSV or JSON (as the API serves it)")
+    a.add_argument("--suite", required=True)
+    a.add_argument("--format", choices=("csv", "json"), default="csv")
+    a.add_argument("-o", "--output", default=None, help="file to write (default: stdout)")
+    a.add_argument("--region", default="domain")
+    a.add_argument("--metric", default="eps_abs")
+    a.add_argument("--stat", choices=("mean", "std", "median", "p95", "max"), default="mean")
+    a.add_argument("--per-case", action="store_true", help="per-case values too (JSON; public or released suites)")
     s.set_defaults(func=_admin)

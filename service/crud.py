@@ -246,19 +246,25 @@ def requeue_stale(session: Session, max_attempts: int) -> list[int]:
 STAT_NAMES = ("mean", "std", "median", "p95", "max")
 
 
-def write_scores(session: Session, submission_id: int, scores: dict) -> int:
+def write_scores(session: Session, submission_id: int, scores: dict, metric_version: int | None = None) -> int:
     """Replace the Score rows of a submission with ``{region: {metric: {stat: value}}}``.
+
+    Every row records ``metric_version`` (default: this code's ``solver.scoring.METRIC_VERSION``,
+    the version that computed ``scores`` in this process).
 
     Also keeps ``latest_scores``: if this is its method's latest scored submission for the case
     (highest id), its rows replace that (method, case)'s rows there. The method's row is locked
     first, so concurrent scorers of one method serialise here. Returns the number of Score rows.
     """
+    from solver.scoring import METRIC_VERSION
+
+    version = METRIC_VERSION if metric_version is None else int(metric_version)
     sub = session.get(Submission, submission_id)
     session.execute(select(Method.id).where(Method.id == sub.method_id).with_for_update())
     session.execute(delete(Score).where(Score.submission_id == submission_id))
     rows = [dict(region=region, metric=metric, **{k: _finite(stats.get(k)) for k in STAT_NAMES})
             for region, metrics in scores.items() for metric, stats in metrics.items() if metric != "n_voxels"]
-    session.add_all(Score(submission_id=submission_id, **r) for r in rows)
+    session.add_all(Score(submission_id=submission_id, metric_version=version, **r) for r in rows)
     where = (LatestScore.method_id == sub.method_id, LatestScore.case_id == sub.case_id)
     current = session.scalar(select(func.max(LatestScore.submission_id)).where(*where))
     if current is None or current <= submission_id:

@@ -28,6 +28,7 @@ PERIPROSTATIC_MM = 10.0  # the periprostatic region's reach from the prostate
 MOVING_MM = 1.0          # the moving region's floor on the true |u|
 CONVENTIONS = ("inverse", "forward")
 STAT_KEYS = ("mean", "std", "median", "p95", "max")
+METRIC_VERSION = 1  # bump when a metric or region changes its definition: `physreg admin rescore` redoes older rows
 
 
 @dataclass(frozen=True)
