@@ -214,6 +214,7 @@ def enqueue_celery(submission_id: int, task_id: str | None = None) -> bool:
                                      retry_policy={"max_retries": 1, "interval_start": 0.0,
                                                    "interval_step": 0.2, "interval_max": 0.2})
     except _transient_errors() as exc:
-        log.error("could not enqueue submission %s (%s); it stays queued until a worker sweeps", submission_id, exc)
+        log.error("could not enqueue submission %s (%s); it stays queued (its outbox entry, or a worker's sweep, "
+                  "publishes it later)", submission_id, exc)
         return False
     return True
