@@ -158,3 +158,30 @@ def test_export_writes_what_the_api_serves(scored, tmp_path, capsys):
     assert float(rows["m"]["mean"]) == pytest.approx(np.mean(vals), rel=1e-9)
     assert _export(settings, "nosuch", "csv") == 1
     assert "nosuch" in capsys.readouterr().err
+
+
+def test_migration_0004_round_trips_with_rows_and_marks_old_scores_version_0(scored):
+    """downgrade 0003 keeps every score row (the column goes, the table is not copied); upgrade gives them 0."""
+    from alembic import command
+    from sqlalchemy import inspect
+
+    from service.db import alembic_config, make_engine, migrate
+
+    settings, factory, ids = scored
+    url = settings.database_url
+    with factory() as s:
+        n_scores = s.query(Score).count()
+    factory.kw["bind"].dispose()
+    command.downgrade(alembic_config(url), "0003")
+    engine = make_engine(url)
+    try:
+        with engine.connect() as conn:
+            assert "outbox" not in inspect(conn).get_table_names()
+            assert "metric_version" not in {c["name"] for c in inspect(conn).get_columns("scores")}
+            assert conn.exec_driver_sql("SELECT COUNT(*) FROM scores").scalar() == n_scores
+        migrate(url)
+        with engine.connect() as conn:
+            versions = conn.exec_driver_sql("SELECT DISTINCT metric_version FROM scores").scalars().all()
+            assert versions == [0] and conn.exec_driver_sql("SELECT COUNT(*) FROM scores").scalar() == n_scores
+    finally:
+        engine.dispose()
