@@ -41,8 +41,9 @@ class Settings(BaseSettings):
                                         "this often")
     heartbeat_timeout_s: float = Field(20.0, gt=0, description="an attempt whose scorer has not beaten for this "
                                        "long is retaken (one whose local process is gone: at once)")
-    republish_after_s: float = Field(10.0, gt=0, description="broker mode: a sweep republishes a submission "
-                                     "queued for longer than this (a publish lost while the broker was down)")
+    republish_after_s: float = Field(300.0, gt=0, description="broker mode: a sweep republishes a submission "
+                                     "queued for longer than this (its message lost with a broker that restarted "
+                                     "empty; a publish that failed is the outbox's)")
     max_queued: int = Field(500, ge=0, description="uploads get 429 while this many submissions are queued or "
                             "scoring; 0: no limit")
     tmp_grace_s: float = Field(60.0, ge=0, description="at start, partial uploads in uploads/.tmp untouched for "

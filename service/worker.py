@@ -6,11 +6,13 @@
 - Without a broker: the embedded polling worker of ``physreg serve``, run on its own
   against the database (see :func:`run_embedded`).
 
-The sweep: at start, submissions left in ``scoring`` past their lease, or whose scorer is gone
-(:mod:`service.heartbeat`), go back to ``queued`` and every queued submission is published again
-(a message lost with a crashed broker or a failed publish is recovered; duplicates are no-ops).
-After that, every ``PHYSREG_SWEEP_INTERVAL_S`` it republishes the submissions it just requeued and
-those queued for longer than ``PHYSREG_REPUBLISH_AFTER_S`` (accepted while the broker was down).
+The sweep: at start and then every ``PHYSREG_SWEEP_INTERVAL_S``, submissions left in ``scoring`` past
+their lease, or whose scorer is gone (:mod:`service.heartbeat`), go back to ``queued`` and are
+published again, as are those queued for longer than ``PHYSREG_REPUBLISH_AFTER_S`` (a message lost
+with a broker that restarted empty; duplicates are no-ops at the claim). A start republishes every
+queued row only when the broker's queue holds fewer messages than there are queued rows: a backlog
+already on the broker would otherwise be delivered once more per starting worker (benchmarks/scale_out.py
+saw 196 deliveries for 120 submissions with 1 worker, 309 with 2).
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ class LeaseSweeper:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._started_ok = True
+        self._backlog: Callable[[], int | None] | None = None
         self._published: dict[int, float] = {}  # id -> monotonic time this sweeper last published it
 
     def _old_queued(self, s, now) -> set[int]:
@@ -86,16 +89,35 @@ class LeaseSweeper:
             log.exception("lease sweep failed; retrying in %.1f s", self.interval_s)
             return False
 
+    def _lost_messages(self) -> bool:
+        """True unless the broker's queue holds at least as many messages as there are queued rows."""
+        from sqlalchemy import func, select
+
+        from service.models import Submission
+
+        held = self._backlog() if self._backlog is not None else None
+        if held is None:
+            return True
+        with self.factory() as s:
+            queued = s.scalar(select(func.count()).select_from(Submission).where(Submission.status == "queued"))
+        if held >= queued:
+            log.info("start-up sweep: the broker holds %d message(s) for %d queued row(s); none republished",
+                     held, queued)
+        return held < queued
+
     def _run(self) -> None:
         pending_full = not self._started_ok
         while not self._stop.wait(self.interval_s):
-            ok = self.safe_sweep(republish_all=pending_full)
+            ok = self.safe_sweep(republish_all=pending_full and self._lost_messages())
             pending_full = pending_full and not ok
 
-    def start_with_full_sweep(self) -> "LeaseSweeper":
-        """The start-up sweep (republish everything queued), then the periodic one. If the
-        start-up sweep fails, the first periodic sweep that succeeds does the full one."""
-        self._started_ok = self.safe_sweep(republish_all=True)
+    def start_with_full_sweep(self, broker_backlog: Callable[[], int | None] | None = None) -> "LeaseSweeper":
+        """The start-up sweep, then the periodic one. It republishes every queued row unless the broker
+        already holds at least that many messages (``broker_backlog``: its queue length, None if unknown):
+        a backlog on the broker would otherwise be delivered once more per starting worker. If the
+        start-up sweep fails, the first periodic sweep that succeeds does it."""
+        self._backlog = broker_backlog
+        self._started_ok = self.safe_sweep(republish_all=self._lost_messages())
         return self.start()
 
     def start(self) -> "LeaseSweeper":
@@ -115,7 +137,8 @@ def run_celery(settings, concurrency: int | None = None) -> int:
     rt = runtime()
     cs, factory = rt.celery, rt.session_factory
     n = int(concurrency or cs.concurrency)
-    sweeper = LeaseSweeper(factory, settings, enqueue_celery).start_with_full_sweep()
+    sweeper = LeaseSweeper(factory, settings, enqueue_celery).start_with_full_sweep(
+        lambda: broker_queue_length(app, cs.queue))
     argv = ["worker", f"--concurrency={n}", f"--pool={'solo' if n == 1 else 'prefork'}", "-Q", cs.queue,
             "--loglevel=INFO", "--without-gossip", "--without-mingle",
             f"--hostname=physreg-{os.getpid()}@{socket.gethostname()}"]
@@ -127,6 +150,16 @@ def run_celery(settings, concurrency: int | None = None) -> int:
     finally:
         sweeper.stop()
     return 0
+
+
+def broker_queue_length(app, queue: str) -> int | None:
+    """Messages waiting on the broker's ``queue`` (Redis: the list's length), None when it cannot be read."""
+    try:
+        with app.connection_for_read() as conn:
+            return int(conn.default_channel.queue_declare(queue=queue, passive=True).message_count)
+    except Exception:  # noqa: BLE001 - unknown: the start-up sweep then republishes everything queued
+        log.warning("could not read the length of broker queue %s", queue, exc_info=True)
+        return None
 
 
 def run_embedded(settings) -> int:
