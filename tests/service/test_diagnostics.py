@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from service.diagnostics import diagnose
+from service.diagnostics import assess, diagnose
 from service.ingest import Declared
 from solver.bundle import BundleReader, write_bundle
 from solver.fields import mm_to_voxel, ras_to_lps
@@ -21,6 +21,11 @@ def _w(truth):
     return truth.inverse.astype(np.float64)
 
 
+def _alts(warnings):
+    """The better-reading warnings (worse_than_zero, when present, comes first)."""
+    return [w for w in warnings if w["code"] != "worse_than_zero"]
+
+
 def test_correct_upload_gives_no_warning(truth):
     assert diagnose(truth, _w(truth), None, Declared()) == []
     assert diagnose(truth, truth.forward.astype(np.float64), None, Declared(convention="forward")) == []
@@ -28,8 +33,8 @@ def test_correct_upload_gives_no_warning(truth):
 
 def test_sign_flipped_inverse_warns_negated(truth):
     warnings = diagnose(truth, -_w(truth), None, Declared())
-    assert warnings and warnings[0]["reading"] == "negated" and warnings[0]["code"] == "sign_flip_suspected"
-    w = warnings[0]
+    assert warnings and _alts(warnings)[0]["reading"] == "negated" and _alts(warnings)[0]["code"] == "sign_flip_suspected"
+    w = _alts(warnings)[0]
     declared = score_field(truth, -_w(truth), "inverse")["domain"]["eps_abs"]["mean"]
     assert w["declared_eps_abs_mean"] == pytest.approx(declared, rel=1e-12)
     assert w["eps_abs_mean"] < 1e-4 and w["declared_eps_abs_mean"] >= 3 * w["eps_abs_mean"]
@@ -38,23 +43,59 @@ def test_sign_flipped_inverse_warns_negated(truth):
 
 def test_ras_components_warn_frame(truth):
     warnings = diagnose(truth, ras_to_lps(_w(truth)), None, Declared())
-    assert warnings[0]["reading"] == "frame=ras"
+    assert _alts(warnings)[0]["reading"] == "frame=ras"
 
 
 def test_voxel_values_declared_as_mm_warn_units(truth):
     warnings = diagnose(truth, mm_to_voxel(_w(truth), truth.grid), None, Declared())
-    assert warnings[0]["reading"] == "units=voxel" and warnings[0]["eps_abs_mean"] < 1e-4
+    assert _alts(warnings)[0]["reading"] == "units=voxel" and _alts(warnings)[0]["eps_abs_mean"] < 1e-4
 
 
 def test_forward_uploaded_as_inverse_warns_convention(truth):
     warnings = diagnose(truth, truth.forward.astype(np.float64), None, Declared())
-    assert warnings[0]["reading"] == "convention=forward" and warnings[0]["eps_abs_mean"] < 1e-4
+    assert _alts(warnings)[0]["reading"] == "convention=forward" and _alts(warnings)[0]["eps_abs_mean"] < 1e-4
 
 
-def test_decimated_scoring_still_detects(truth):
-    warnings = diagnose(truth, -_w(truth), None, Declared(), stride=2)
-    assert warnings[0]["reading"] == "negated"
-    assert diagnose(truth, _w(truth), None, Declared(), stride=2) == []
+def test_declared_reading_worse_than_zero_always_warns_with_both_numbers(truth):
+    """The forward field declared inverse is worse than doing nothing: said first, with both numbers."""
+    a = assess(truth, truth.forward.astype(np.float64), Declared())
+    w = a.warnings[0]
+    assert w["code"] == "worse_than_zero" and a.declared_eps > a.zero_eps
+    assert f"{a.declared_eps:.2f} mm against {a.zero_eps:.2f} mm" in w["message"]
+    assert "worse than doing nothing" in w["message"] and "swap fixed and moving" in w["message"]
+    # the zero field's ε at the compared voxels is |u| there (inverse convention), by definition
+    u = np.linalg.norm(truth.forward.astype(np.float64), axis=-1)
+    assert a.zero_eps == pytest.approx(u[truth.valid & (u > 0.5)].mean(), rel=1e-9)
+
+
+def test_worse_than_zero_warns_even_when_no_reading_is_better(truth):
+    """Noise: no alternative reading helps, and the declared one is worse than the zero field."""
+    noise = np.random.default_rng(3).normal(scale=5.0, size=truth.inverse.shape)
+    a = assess(truth, noise, Declared())
+    assert [w["code"] for w in a.warnings] == ["worse_than_zero"]
+    assert "If the declaration is right" in a.warnings[0]["message"]
+
+
+def test_compared_voxels_are_scored_as_score_field_scores_them(truth):
+    """ε at the compared voxels equals score_field's over the same voxels (domain here: all move)."""
+    f = _w(truth) * 0.7
+    a = assess(truth, f, Declared())
+    u = np.linalg.norm(truth.forward.astype(np.float64), axis=-1)
+    assert (u[truth.valid] > 0.5).all()  # so the compared voxels are the domain
+    assert a.declared_eps == pytest.approx(score_field(truth, f, "inverse")["domain"]["eps_abs"]["mean"], rel=1e-9)
+    assert a.n_voxels == int(truth.valid.sum())
+
+
+def test_a_mildly_wrong_reading_is_caught_from_1_5x(truth):
+    """An alternative about 2x better warns (the old 3x rule let it pass); 1.2x does not."""
+    w = _w(truth)
+    wrong = assess(truth, -0.35 * w, Declared())  # declared about 1.35|u|, negated about 0.65|u|: about 2x
+    assert 1.5 < wrong.declared_eps / min(r["eps_abs_mean"] for r in wrong.readings) < 3.0
+    assert "sign_flip_suspected" in [x["code"] for x in wrong.warnings]
+    assert diagnose(truth, 0.6 * w, None, Declared()) == []  # poor but right: about 0.4|u| against 1.6|u| negated
+    # a field that recovers a third of the motion reads better scaled by the spacing: the warning says both
+    small = diagnose(truth, 0.35 * w, None, Declared())
+    assert [x["code"] for x in small] == ["units_suspected"] and "only about" in small[0]["message"]
 
 
 def test_reads_the_upload_when_given_a_path(truth, tmp_path):
@@ -62,7 +103,7 @@ def test_reads_the_upload_when_given_a_path(truth, tmp_path):
     np.save(tmp_path / "stored", -_w(truth))
     warnings = diagnose(truth=truth, path=tmp_path / "stored.npy", filename="mine.npy", declared=Declared(),
                         scores={})
-    assert warnings[0]["reading"] == "negated" and "npy" in warnings[0]["message"]
+    assert _alts(warnings)[0]["reading"] == "negated" and "npy" in _alts(warnings)[0]["message"]
 
 
 @pytest.mark.parametrize("declared", [Declared(), Declared(frame="ras"), Declared(units="voxel")])
@@ -75,8 +116,8 @@ def test_positions_instead_of_displacements_are_named(truth, declared):
     else:
         canonical = positions  # RAS positions converted RAS -> LPS are LPS positions again
     warnings = diagnose(truth, canonical, None, declared)
-    assert warnings[0]["code"] == "positions_suspected" and "x + u" in warnings[0]["message"]
-    assert warnings[0]["eps_abs_mean"] < 1e-4 < warnings[0]["declared_eps_abs_mean"]
+    assert _alts(warnings)[0]["code"] == "positions_suspected" and "x + u" in _alts(warnings)[0]["message"]
+    assert _alts(warnings)[0]["eps_abs_mean"] < 1e-4 < _alts(warnings)[0]["declared_eps_abs_mean"]
 
 
 @pytest.mark.parametrize("declared", [Declared(), Declared(frame="ras"), Declared(units="voxel")])
@@ -88,5 +129,5 @@ def test_components_in_reverse_order_are_named(truth, declared):
     canonical = ras_to_lps(stored) if declared.frame == "ras" else \
         (stored @ truth.grid.index_to_physical_matrix.T if declared.units == "voxel" else stored)
     warnings = diagnose(truth, canonical, None, declared)
-    assert warnings[0]["code"] == "component_order_suspected" and "(z, y, x)" in warnings[0]["message"]
-    assert warnings[0]["eps_abs_mean"] < 1e-4
+    assert _alts(warnings)[0]["code"] == "component_order_suspected" and "(z, y, x)" in _alts(warnings)[0]["message"]
+    assert _alts(warnings)[0]["eps_abs_mean"] < 1e-4
