@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 from dataclasses import dataclass
 
 from fastapi import APIRouter, Request
@@ -19,6 +20,7 @@ from ...models import Submission
 from ...queue import enqueue
 from ...schemas import ErrorResponse, SubmissionAccepted, SubmissionPublic
 from ...storage import FILE_FIELD, ReceivedUpload, commit_upload, receive_upload
+from ...validation import ValidationReport
 from ..deps import ApiError, CaseIdPath, CurrentTeam, SessionFactoryDep, SettingsDep, SubmissionIdPath
 from .cases import get_case_or_404
 
@@ -49,13 +51,17 @@ class _Form:
     runtime_s: float | None
 
 
+def _declared(fields: dict[str, str]) -> Declared:
+    return Declared(*((fields.get(k) or default).strip().lower()
+                      for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
+
+
 def _parse_form(fields: dict[str, str]) -> _Form:
     method = fields.get("method", "").strip()
     if not method:
         raise IngestError("missing_method", "form field 'method' is required", "add -F method=NAME")
     names.check_method_name(method)  # the one rule for method names (service.names)
-    declared = Declared(*((fields.get(k) or default).strip().lower()
-                          for k, default in (("convention", "inverse"), ("frame", "lps"), ("units", "mm"))))
+    declared = _declared(fields)
     runtime = None
     if fields.get("runtime_s"):
         try:
@@ -181,3 +187,59 @@ def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
             convention=sub.convention, frame=sub.frame, units=sub.units, runtime_s=sub.runtime_s, sha256=sub.sha256,
             size_bytes=sub.size_bytes, attempts=sub.attempts, created_at=sub.created_at, started_at=sub.started_at,
             finished_at=sub.finished_at, scores_hidden=hidden, scores=scores)
+
+
+# -- dry run (POST /validate): same form, reader and limits, nothing stored, no quota ----------------
+VALIDATE_FORM = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+    "type": "object", "required": [FILE_FIELD, "case"],
+    "properties": {"case": {"type": "string", "example": "pelvis-quick-c00-exp1",
+                            "description": "a PUBLIC case id (hidden cases are refused: the report shows scores)"},
+                   **{k: v for k, v in UPLOAD_FORM["requestBody"]["content"]["multipart/form-data"]["schema"]
+                      ["properties"].items() if k in (FILE_FIELD, "convention", "frame", "units")}}}}}}}
+_dry_runs = threading.BoundedSemaphore(1)  # one synchronous dry run at a time in this process
+
+
+def _validate_limit(factory, settings: Settings) -> int:
+    with factory() as s:
+        return settings.upload_limit_bytes(crud.largest_case_voxels(s))
+
+
+def _dry_run(factory, settings: Settings, up: ReceivedUpload) -> dict:
+    from ...scoring import default_cache
+    from ...validation import dry_run
+
+    case_id = (up.fields.get("case") or "").strip()
+    if not case_id:
+        raise IngestError("missing_case", "form field 'case' is required", "add -F case=CASE_ID (a public case)")
+    declared = _declared(up.fields)
+    with factory() as s:
+        case = get_case_or_404(s, case_id)
+        if not (case.visibility == "public" and case.suite.visibility == "public"):
+            raise ApiError(403, "hidden_case", f"case {case_id} belongs to the hidden suite {case.suite.name}: a dry "
+                           "run reports scores and diagnostics, which would reveal its truth",
+                           "validate on a public case of the same grid, then upload to the hidden case")
+        grid, bundle = _grid(case.grid), case.path
+    if not _dry_runs.acquire(blocking=False):
+        raise ApiError(429, "busy", "another dry run is being scored on this server", "try again in a few seconds",
+                       headers={"Retry-After": "5"})
+    try:
+        return dry_run(up.path, up.filename, case_id, grid, lambda: default_cache(settings).get(bundle), declared)
+    finally:
+        _dry_runs.release()
+
+
+@router.post("/validate", response_model=ValidationReport, responses={**ERRORS, 403: {"model": ErrorResponse}},
+             openapi_extra=VALIDATE_FORM, summary="Dry run on a public case: checks, diagnostics and the score it "
+             "would get; nothing stored, no quota used")
+async def validate_upload(request: Request, team: CurrentTeam, factory: SessionFactoryDep, settings: SettingsDep):
+    limit = await run_in_threadpool(_validate_limit, factory, settings)
+    declared_len = request.headers.get("content-length")
+    if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:
+        raise IngestError("too_large", f"upload of {int(declared_len) / 2**20:.1f} MiB exceeds the limit of "
+                          f"{limit / 2**20:.1f} MiB", "send a float32 field on the case grid")
+    up = await receive_upload(request.headers.get("content-type", ""), request.stream(),
+                              settings.uploads_dir / ".tmp", limit)
+    try:
+        return await run_in_threadpool(_dry_run, factory, settings, up)
+    finally:
+        up.discard()
