@@ -23,7 +23,7 @@ import httpx
 
 log = logging.getLogger(__name__)
 
-FINAL = ("scored", "failed")
+FINAL = ("scored", "failed", "superseded")
 DEFAULT_URL = "http://127.0.0.1:8000"
 IMAGES = ("reference.nii.gz", "deformed.nii.gz")
 
@@ -157,11 +157,27 @@ class Client:
                                            "application/octet-stream")})
         return self._check(r)
 
+    def validate(self, case_id: str, field: str | os.PathLike, convention: str = "inverse", frame: str = "lps",
+                 units: str = "mm") -> dict:
+        """``POST /api/v1/validate``: a dry run on a public case (nothing stored, no quota); the report."""
+        path = Path(field)
+        data = {"case": case_id, "convention": convention, "frame": frame, "units": units}
+        with self._http() as http, open(path, "rb") as fh, \
+                _bar(path.stat().st_size, f"upload {path.name}", self.progress) as bar:
+            r = http.post("/api/v1/validate", data=data,
+                          files={"field": (path.name, _ProgressReader(fh, bar) if self.progress else fh,
+                                           "application/octet-stream")})
+        return self._check(r)
+
+    def page_url(self, submission_id: int) -> str:
+        """The submission's page on the site (status, scores, warnings)."""
+        return f"{self.url.rstrip('/')}/submissions/{submission_id}"
+
     def submission(self, submission_id: int) -> dict:
         return self.get(f"/api/v1/submissions/{submission_id}")
 
     def wait(self, submission_id: int, timeout_s: float = 600.0, interval_s: float = 0.5) -> dict:
-        """Poll until the submission is scored or failed."""
+        """Poll until the submission is scored, failed or superseded (a newer one of its method took its place)."""
         t_end = time.monotonic() + timeout_s
         while True:
             body = self.submission(submission_id)
@@ -178,6 +194,24 @@ def warning_lines(body: dict) -> list[str]:
     for w in body.get("warnings") or []:
         out.append(w.get("message", json.dumps(w)) if isinstance(w, dict) else str(w))
     return out
+
+
+def format_validation(report: dict, regions=("prostate", "domain")) -> list[str]:
+    """A dry run's report in plain words: grid, declaration, what it would score, the warnings."""
+    d, g, dec = report["diagnostics"], report["grid"], report["declared"]
+    grid = "the case grid" if g["match"] == "exact" else "half resolution (upsampled trilinearly, as when scored)"
+    lines = [f"{report['case_id']}: {report['format']} field on {grid}, read as convention={dec['convention']} "
+             f"frame={dec['frame']} units={dec['units']} (dry run: nothing stored, no quota used)",
+             f"  mean eps over the {d['n_voxels']} voxels that move more than 0.5 mm: "
+             f"{d['declared_eps_abs_mean']:.3f} mm as declared, {d['zero_field_eps_abs_mean']:.3f} mm for the zero field"]
+    for r in sorted(d["readings"], key=lambda r: r["eps_abs_mean"]):
+        lines.append(f"    read as {r['reading']:<26} {r['eps_abs_mean']:.3f} mm")
+    lines.append("  it would score:")
+    lines += format_scores({"id": "-", "status": "", "scores": report["would_score"]}, regions)[1:]
+    lines += [f"  warning: {w}" for w in warning_lines(report)]
+    if report["ok"]:
+        lines.append("  no warning: the declaration reads this field best")
+    return lines
 
 
 def format_scores(body: dict, regions=("prostate", "domain")) -> list[str]:

@@ -12,7 +12,7 @@ import numpy as np
 from sqlalchemy import delete, func, or_, select, update
 from sqlalchemy.orm import Session
 
-from . import names
+from . import dedupe, names
 from .heartbeat import scorer_id
 from .ingest import IngestError
 from .models import Case, LatestScore, Method, Score, Submission, Suite, Team, utcnow
@@ -160,12 +160,12 @@ def bundle_paths(root: str | Path) -> list[Path]:
 
 
 # -- submissions -----------------------------------------------------------------
-def find_duplicate(session: Session, method_id: int, case_pk: int, sha256: str) -> Submission | None:
-    return session.scalar(select(Submission).where(
-        Submission.method_id == method_id, Submission.case_id == case_pk, Submission.sha256 == sha256))
+def find_duplicate(session: Session, method_id: int, case_pk: int, sha256: str, declared=None) -> Submission | None:
+    """The submission this upload repeats: same file (sha256) and declaration, not superseded (service.dedupe)."""
+    return dedupe.find_duplicate(session, method_id, case_pk, sha256, declared)
 
 
-def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: str) -> None:
+def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: str, declared=None) -> None:
     """On a hidden, unreleased suite each method gets one scored submission per case.
 
     Call it in the transaction that inserts the submission, before the insert: it locks the
@@ -180,12 +180,14 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
     suite = session.get(Suite, case.suite_id)
     if suite.per_case_scores_visible:
         return
-    taken = session.scalar(select(Submission.sha256).where(
+    taken = session.scalar(select(Submission).where(
         Submission.method_id == method.id, Submission.case_id == case.id, Submission.status != "failed").limit(1))
-    if taken is not None and taken != sha256:
+    if taken is not None and (dedupe.file_sha256(session, taken) != sha256
+                              or (declared is not None and not dedupe.same_declaration(taken, declared))):
         raise IngestError("hidden_resubmission",
                           f"method {method.name!r} already has a submission for hidden case {case.case_id}",
-                          "a hidden suite scores one submission per method and case: upload a new version "
+                          "a hidden suite scores one submission per method and case (the same file with another "
+                          "convention, frame or units is another submission): upload a new version "
                           "under a new method name (it starts over on every case and counts against the "
                           "daily limits)")
 

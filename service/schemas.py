@@ -138,7 +138,10 @@ class SubmissionPublic(BaseModel):
     suite: str
     team: str
     method: str
-    status: Literal["queued", "scoring", "scored", "failed"]
+    status: Literal["queued", "scoring", "scored", "failed", "superseded"] = Field(
+        description="superseded: scored, but a newer scored submission of the same method and case is on the board "
+                    "in its place (its id in superseded_by)")
+    superseded_by: int | None = Field(None, description="the newer submission the board shows instead of this one")
     error: str | None
     warnings: list[Any]
     format: str

@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
-from ... import crud, names
+from ... import crud, dedupe, names
 from ...backlog import check_backlog
 from ...config import Settings
 from ...db import writing
@@ -94,8 +94,8 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         case = get_case_or_404(s, case_id)
         grid = _grid(case.grid)
         method = crud.get_method(s, team, form.method)
-        dup = crud.find_duplicate(s, method.id, case.id, up.sha256) if method is not None else None
-        if dup is not None:
+        dup = crud.find_duplicate(s, method.id, case.id, up.sha256, form.declared) if method is not None else None
+        if dup is not None:  # same file, same declaration, not superseded (service.dedupe)
             return dup.id, False
         _check_limit(settings.submissions_per_day, method and crud.submissions_today(s, method.id, case.suite_id),
                      f"method {form.method!r}", case.suite.name)
@@ -114,10 +114,15 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
             method = crud.get_method(s, team, form.method)
         s.commit()  # end any read; the next transaction reads then writes, so it must begin as a writer
         writing(s)  # (SQLite: a deferred read-then-write transaction fails at once when another wrote)
-        crud.reserve_hidden_slot(s, method, case, up.sha256)  # README "Hidden-suite policy"
+        crud.reserve_hidden_slot(s, method, case, up.sha256, form.declared)  # README "Hidden-suite policy"
+        dup = crud.find_duplicate(s, method.id, case.id, up.sha256, form.declared)  # again, under the lock
+        if dup is not None:
+            s.rollback()
+            return dup.id, False
+        key = dedupe.new_key(s, method.id, case.id, up.sha256)  # the file's sha256, or a derived key if taken
         rel = commit_upload(up, settings.data_dir, case.id)
         sub = Submission(method_id=method.id, case_id=case.id, file_path=str(rel), filename=up.filename,
-                         size_bytes=up.size, sha256=up.sha256, format=up.format, convention=form.declared.convention,
+                         size_bytes=up.size, sha256=key, format=up.format, convention=form.declared.convention,
                          frame=form.declared.frame, units=form.declared.units, runtime_s=form.runtime_s)
         s.add(sub)
         try:
@@ -125,7 +130,9 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         except IntegrityError:  # a concurrent identical upload won the race
             s.rollback()
             up.discard()
-            dup = crud.find_duplicate(s, method.id, case.id, up.sha256)
+            dup = crud.find_duplicate(s, method.id, case.id, up.sha256, form.declared)
+            if dup is None:
+                raise
             return dup.id, False
         except BaseException:  # no row: leave no orphaned file behind
             s.rollback()
@@ -181,10 +188,13 @@ def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
         suite = sub.case.suite
         hidden = not suite.per_case_scores_visible
         scores = None if hidden or sub.status != "scored" else crud.scores_of(s, sub.id)
+        newer = dedupe.superseded_by(s, sub)  # a newer scored submission of its method is on the board
+        status = "superseded" if newer is not None and sub.status == "scored" else sub.status
         return SubmissionPublic(
             id=sub.id, case_id=sub.case.case_id, suite=suite.name, team=sub.method.team.name, method=sub.method.name,
-            status=sub.status, error=sub.error, warnings=sub.warnings or [], format=sub.format,
-            convention=sub.convention, frame=sub.frame, units=sub.units, runtime_s=sub.runtime_s, sha256=sub.sha256,
+            status=status, superseded_by=newer, error=sub.error, warnings=sub.warnings or [], format=sub.format,
+            convention=sub.convention, frame=sub.frame, units=sub.units, runtime_s=sub.runtime_s,
+            sha256=dedupe.file_sha256(s, sub),
             size_bytes=sub.size_bytes, attempts=sub.attempts, created_at=sub.created_at, started_at=sub.started_at,
             finished_at=sub.finished_at, scores_hidden=hidden, scores=scores)
 
