@@ -209,9 +209,17 @@ class Leaderboard(BaseModel):
 
 
 class TeamCreated(BaseModel):
-    model_config = _examples({"team": "mylab", "token": "prb_0123abcd4567ef89_..."})
+    model_config = _examples({"team": "mylab", "token": "prb_0123abcd4567ef89_...",
+                              "database": "postgresql+psycopg://physreg:***@db:5432/physreg"})
     team: str
     token: str
+    database: str | None = Field(None, description="the database the team was written to (password hidden): "
+                                 "the one this server reads tokens from")
+
+
+class TeamCreate(BaseModel):
+    model_config = _examples({"name": "mylab"})
+    name: str = Field(min_length=1, max_length=100, description="team name (service.names rules)")
 
 
 class SuiteRelease(BaseModel):

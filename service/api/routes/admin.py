@@ -7,22 +7,35 @@ from fastapi import APIRouter, Path
 
 from ... import crud
 from ...db import writing
-from ...schemas import ErrorResponse, SuitePublic, SuiteRelease, TeamCreated
-from ..deps import AdminDep, ApiError, SessionDep, SuitePath
+from ...schemas import ErrorResponse, SuitePublic, SuiteRelease, TeamCreate, TeamCreated
+from ..deps import AdminDep, ApiError, SessionDep, SettingsDep, SuitePath
 from .suites import suite_public
 
 router = APIRouter(prefix="/admin", tags=["admin"], responses={401: {"model": ErrorResponse},
                                                                404: {"model": ErrorResponse}})
 
 
-@router.post("/teams/{name}", response_model=TeamCreated, status_code=201, summary="Create a team; token shown once",
-             responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
-def create_team(name: Annotated[str, Path(min_length=1, max_length=100, examples=["mylab"])], _: AdminDep,
-                session: SessionDep):
+def _create_team(session, settings, name: str) -> TeamCreated:
+    from ...admin import database_label
+
     writing(session)
     team, token = crud.create_team(session, name)  # validates the name (service.names); 409 if it exists
     session.commit()
-    return TeamCreated(team=team.name, token=token)
+    return TeamCreated(team=team.name, token=token, database=database_label(settings.database_url))
+
+
+@router.post("/teams", response_model=TeamCreated, status_code=201,
+             summary="Create a team (JSON body {\"name\": ...}); its token is shown once",
+             responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
+def create_team_from_body(body: TeamCreate, _: AdminDep, session: SessionDep, settings: SettingsDep):
+    return _create_team(session, settings, body.name)
+
+
+@router.post("/teams/{name}", response_model=TeamCreated, status_code=201, summary="Create a team; token shown once",
+             responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
+def create_team(name: Annotated[str, Path(min_length=1, max_length=100, examples=["mylab"])], _: AdminDep,
+                session: SessionDep, settings: SettingsDep):
+    return _create_team(session, settings, name)
 
 
 @router.post("/suites/{suite}/release", response_model=SuitePublic, summary="Release (or hide) per-case scores")
