@@ -100,8 +100,8 @@ READINGS = (
             "are its x and y components in the other frame (RAS/LPS)?"),
     Reading("units", "units_suspected", _units,
             "the field scores {ratio:.1f}x better read as {reading}: VoxelMorph, MONAI and Learn2Reg give voxel "
-            "units, ITK-based tools give mm (if the units are right, the field recovers only about {scale} of "
-            "the motion)", "is it in the other units (voxel/mm)?"),
+            "units, ITK-based tools give mm (if the units are right, the field {scale})",
+            "is it in the other units (voxel/mm)?"),
     Reading("positions", "positions_suspected", _positions,
             "the field scores {ratio:.1f}x better with the voxel positions subtracted: it may hold positions "
             "x + u (a deformation or coordinate map) instead of displacements u",
@@ -189,11 +189,12 @@ def assess(truth: CaseTruth, field: np.ndarray, declared, *, raw=None, ratio: fl
 
 
 def _scale(f: np.ndarray, alt_field: np.ndarray) -> str:
-    """How much smaller the declared field is than the alternative one (median |f| / |alt|), as a share."""
+    """How the declared field's size compares with the better-reading one (median |f| / |alt|), in words."""
     a, b = norm(f), norm(alt_field)
     keep = b > 1e-9
     ratio = float(np.median(a[keep] / b[keep])) if keep.any() else 1.0
-    return f"{100 * ratio:.0f} %" if ratio < 1 else f"{ratio:.1f}x"
+    return f"recovers only about {100 * ratio:.0f} % of the motion" if ratio < 1 else \
+        f"moves about {ratio:.1f}x as far as the motion"
 
 
 def _alt_warning(r: Reading, label: str, alt: float, base: float, n: int, floor_mm: float, raw,

@@ -131,3 +131,13 @@ def test_components_in_reverse_order_are_named(truth, declared):
     warnings = diagnose(truth, canonical, None, declared)
     assert _alts(warnings)[0]["code"] == "component_order_suspected" and "(z, y, x)" in _alts(warnings)[0]["message"]
     assert _alts(warnings)[0]["eps_abs_mean"] < 1e-4
+
+
+def test_mm_values_declared_voxel_warn_units_with_the_size_in_words(truth):
+    """mm values declared as voxels come out spacing times too large: the warning says how much."""
+    from solver.fields import voxel_to_mm
+
+    canonical = voxel_to_mm(_w(truth), truth.grid)  # ingest multiplies the (mm) values by the spacing
+    warnings = _alts(diagnose(truth, canonical, None, Declared(units="voxel")))
+    assert warnings[0]["reading"] == "units=mm" and warnings[0]["eps_abs_mean"] < 1e-4
+    assert "moves about 2.2x as far as the motion" in warnings[0]["message"]  # spacing 2, 2, 2.5 mm
