@@ -92,3 +92,13 @@ def test_validate_refuses_what_upload_refuses_and_hidden_cases(api, data_dir, pu
 def test_a_ras_field_declared_ras_validates_clean(api, pub):
     body = _validate(api, "p1", ras_to_lps(pub), frame="ras").json()
     assert body["ok"], body["warnings"]
+
+
+def test_dry_runs_use_no_daily_limit(api, pub):
+    api.settings.submissions_per_day = 1
+    for _ in range(3):
+        assert _validate(api, "p1", pub).status_code == 200
+    assert api.upload("p1", pub).status_code == 202  # the one submission of the day is still there
+    r = api.upload("p1", pub + 0.5)
+    assert r.status_code == 429 and r.json()["error"]["code"] == "rate_limited"
+    assert _validate(api, "p1", pub).status_code == 200  # and a dry run still answers past the limit
