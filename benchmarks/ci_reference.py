@@ -22,12 +22,13 @@ import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from . import live
 
 REPO = Path(__file__).resolve().parents[1]
 SUITE = "pelvis-quick"
@@ -45,15 +46,8 @@ CI_METHODS: dict[str, dict] = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _physreg(env: dict, *args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
-                          text=True, **kw)
+    return live.run_physreg(env, *args, **kw)
 
 
 def ensure_suite(cases_dir: Path, rebuild: bool) -> tuple[Path, str]:
@@ -71,47 +65,29 @@ def ensure_suite(cases_dir: Path, rebuild: bool) -> tuple[Path, str]:
     return cases_dir, "built"
 
 
-class Service:
-    """``physreg serve`` in a subprocess on a free loopback port, with its own data dir."""
+class Service(live.Server):
+    """``physreg serve`` (SQLite, embedded worker) on a free loopback port, with its own data dir."""
 
     def __init__(self, data_dir: Path):
         self.data_dir = data_dir
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.env = {**os.environ, "PHYSREG_DATA_DIR": str(data_dir),
-                    "PHYSREG_DATABASE_URL": f"sqlite:///{data_dir}/physreg.db", "PHYSREG_BROKER_URL": ""}
-        self.log = open(data_dir / "serve.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--no-demo", "--port",
-                                      str(self.port)], cwd=REPO, env=self.env, stdout=self.log, stderr=subprocess.STDOUT)
+        env = {"PHYSREG_DATA_DIR": str(data_dir), "PHYSREG_DATABASE_URL": f"sqlite:///{data_dir}/physreg.db",
+               "PHYSREG_BROKER_URL": ""}
+        super().__init__(env, data_dir / "serve.log", timeout_s=180.0)
 
-    def wait_ready(self, timeout_s: float = 180.0) -> None:
-        import httpx
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"physreg serve exited with {self.proc.returncode}; see {self.data_dir}/serve.log")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.3)
-        raise SystemExit(f"physreg serve never answered /healthz within {timeout_s} s")
+    def start(self, timeout_s: float | None = None) -> "Service":
+        """Launch and wait for /healthz; SystemExit (pointing at serve.log) when it does not come up."""
+        try:
+            return super().start(timeout_s)
+        except RuntimeError as exc:
+            raise SystemExit(f"physreg serve did not come up ({exc}); see {self.data_dir}/serve.log") from None
 
     def create_team(self, name: str) -> str:
+        """A new team's API token, from ``physreg admin create-team``."""
         r = _physreg(self.env, "admin", "create-team", name, timeout=120)
         m = re.search(r"prb_\S+", r.stdout)
         if r.returncode != 0 or not m:
             raise SystemExit(f"admin create-team failed: {r.stderr}")
         return m.group(0)
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-        self.log.close()
 
 
 def submit_all(client, cache: Path) -> tuple[dict, list]:
@@ -227,15 +203,11 @@ def main(argv=None) -> int:
         for d in (SUITE, f"{SUITE}-test"):
             if (cases_dir / d).exists():
                 shutil.copytree(cases_dir / d, data / "cases" / d)
-        svc = Service(data)
-        try:
-            svc.wait_ready()
+        with Service(data) as svc:
             client = Client(svc.url, svc.create_team("ci-reference"))
             runs, _ = submit_all(client, data / "download-cache")
             summary = summarize(runs)
             print(table(client))
-        finally:
-            svc.stop()
     baseline = None if args.update_baseline or not BASELINE.exists() else json.loads(BASELINE.read_text())
     fails = check(summary, runs, baseline)
     if baseline is None and not args.update_baseline:

@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .service_perf import Server, _cli, _wait_scored, make_case, upload
+from .live import Server, cli, wait_scored
+from .service_perf import upload
+from .synthetic import make_case
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +96,7 @@ def mixed_load(url: str, token: str, files: list[tuple[str, Path]], duration_s: 
         t.join()
     wall = time.perf_counter() - t0
     with httpx.Client(timeout=60) as c:
-        done = _wait_scored(c, url, uploaded, timeout_s=300)
+        done = wait_scored(c, url, uploaded, timeout_s=300)
     a = np.asarray(lat) * 1000.0
     return {"readers": readers, "duration_s": wall, "requests": int(a.size), "requests_per_s": a.size / wall,
             "p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
@@ -183,7 +185,7 @@ def _seed(env: dict, tmp: Path, token: str, bundles: dict) -> None:
                 fp = tmp / f"seed-{m}-{cid}.npy"
                 np.save(fp, (b.inverse + np.float32(0.05 * m)).astype(np.float32))
                 ids.append(upload(c, srv.url, token, cid, fp, f"seed-{m}")[1]["id"])
-        _wait_scored(c, srv.url, ids, timeout_s=300)
+        wait_scored(c, srv.url, ids, timeout_s=300)
 
 
 def _summary(windows: list[dict], lat: list[float], rows_after: dict) -> dict:
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> dict:
             cid = f"growth-{k}"
             bundles[cid] = make_case(SIZE, cid, SUITE, "public")
             write_bundle(tmp / "fresh" / "cases" / SUITE / f"{cid}.h5", bundles[cid])
-        token = _cli(envs["fresh"], "admin", "create-team", "growth").splitlines()[-1]
+        token = cli(envs["fresh"], "admin", "create-team", "growth").splitlines()[-1]
         _seed(envs["fresh"], tmp, token, bundles)
         shutil.copytree(tmp / "fresh", tmp / "grown")
         results["fresh_rows"] = counts(dbs["fresh"])

@@ -35,19 +35,23 @@ import argparse
 import json
 import logging
 import os
-import re
-import shutil
-import socket
-import subprocess
 import sys
 import tempfile
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from . import live
+from .live import RssSampler, Server, cli, free_port, wait_scored
+from .loadgen import CpuMeter, leaderboard_latency, leaderboard_phase, parse_wrk, wrk_latency
+from .synthetic import make_case
+
+# Re-exported: other benchmarks and tests import these from here.
+__all__ = ["PELVIS_V1", "TARGETS", "CpuMeter", "PerfConfig", "RssSampler", "Server", "bare_interpolation_s", "cli",
+           "free_port", "leaderboard_latency", "leaderboard_phase", "main", "make_case", "parse_wrk", "upload",
+           "wait_scored", "wrk_latency"]
 
 log = logging.getLogger(__name__)
 
@@ -69,121 +73,12 @@ class PerfConfig:
     out: str = "results/service_perf.json"
 
 
-# -- synthetic cases ---------------------------------------------------------------
-
-def make_case(size, case_id: str, suite: str, visibility: str):
-    """An analytic case: u = A x + t (its inverse is exact and affine), a few labelled organs."""
-    from solver.bundle import CaseBundle
-    from solver.grid import Grid
-
-    grid = Grid(size=size, spacing=(1.5, 1.5, 2.0), origin=(-0.75 * size[0], -0.75 * size[1], -1.0 * size[2]))
-    A = np.array([[0.03, 0.01, 0.0], [-0.01, 0.02, 0.005], [0.0, 0.004, -0.025]])
-    t = np.array([1.5, -2.0, 0.8])
-    x = grid.voxel_centers(np.float32)
-    u = (x @ A.T.astype(np.float32) + t.astype(np.float32)).astype(np.float32)
-    M = np.linalg.inv(np.eye(3) + A)
-    w = (x @ (M - np.eye(3)).T.astype(np.float32) - (M @ t).astype(np.float32)).astype(np.float32)
-    r = np.linalg.norm(x / (0.5 * np.asarray(grid.size) * np.asarray(grid.spacing)), axis=-1)
-    labels = np.where(r < 0.9, 1, 0).astype(np.uint8)
-    for lid, centre, rad in ((3, (0.0, 0.1, 0.0), 0.2), (4, (0.0, -0.3, 0.1), 0.25), (5, (0.0, 0.45, 0.0), 0.15)):
-        labels[np.linalg.norm(x / (0.5 * np.asarray(grid.size) * np.asarray(grid.spacing)) - centre, axis=-1) < rad] = lid
-    del x, r
-    return CaseBundle(case_id=case_id, suite=suite, grid=grid,
-                      labels_table={0: "outside", 1: "soft_tissue", 3: "prostate", 4: "bladder", 5: "rectum"},
-                      reference_image=labels.astype(np.float32) * 40.0, reference_labels=labels,
-                      deformed_image=labels.astype(np.float32) * 40.0, deformed_labels=labels.copy(),
-                      forward=u, inverse=w, valid=labels > 0,
-                      scene={"suite": suite, "case_id": case_id, "split": "test", "visibility": visibility,
-                             "load": {"kind": "affine", "scale": 1.0}},
-                      stats={"analytic": "affine"}, solver_version="benchmark",
-                      mesh_nodes=np.zeros((4, 3)), mesh_tets=np.array([[0, 1, 2, 3]]), mesh_material=np.array([1]),
-                      mesh_displacement=np.zeros((4, 3)), mesh_constrained=np.array([0]),
-                      mesh_loaded=np.array([], int),
-                      material_table={"1": {"name": "soft_tissue", "E_kPa": 10.0, "nu": 0.45}})
-
-
-# -- the server --------------------------------------------------------------------
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    def __init__(self, env: dict, log_path: Path):
-        self.env, self.log_path = env, log_path
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> "Server":
-        import httpx
-
-        with open(self.log_path, "ab") as logf:
-            self.proc = subprocess.Popen([sys.executable, "-m", "physreg", "serve", "--host", "127.0.0.1",
-                                          "--port", str(self.port), "--no-demo"], cwd=REPO,
-                                         env={**os.environ, **self.env}, stdout=logf, stderr=subprocess.STDOUT)
-        t_end = time.monotonic() + 120
-        while time.monotonic() < t_end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}); see {self.log_path}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
-        raise RuntimeError("server did not become ready in 120 s")
-
-    def __exit__(self, *exc):
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-
-class RssSampler:
-    """Peak RSS of a process, sampled in a thread."""
-
-    def __init__(self, pid: int, interval_s: float = 0.002):
-        import psutil
-
-        self.proc, self.interval_s = psutil.Process(pid), interval_s
-        self.peak = self.base = self.proc.memory_info().rss
-        self._stop = threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        while not self._stop.is_set():
-            self.peak = max(self.peak, self.proc.memory_info().rss)
-            time.sleep(self.interval_s)
-
-    def __enter__(self):
-        self._t.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._t.join()
-        self.peak = max(self.peak, self.proc.memory_info().rss)
-
-
-def _cli(env: dict, *args: str) -> str:
-    out = subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env={**os.environ, **env},
-                         capture_output=True, text=True, check=True)
-    return out.stdout.strip()
-
-
 def upload(client, url: str, token: str, case_id: str, path: Path, method: str) -> tuple[float, dict]:
+    """Upload the field file at ``path`` as an inverse field; (seconds the request took, the API's JSON)."""
     t0 = time.perf_counter()
     with open(path, "rb") as fh:
-        r = client.post(f"{url}/api/v1/cases/{case_id}/submissions", headers={"Authorization": f"Bearer {token}"},
-                        files={"field": (path.name, fh, "application/octet-stream")},
-                        data={"method": method, "convention": "inverse", "runtime_s": "1.0"})
+        r = live.upload(client, url, token, case_id, fh, method, filename=path.name, convention="inverse",
+                        runtime_s="1.0")
     dt = time.perf_counter() - t0
     if r.status_code not in (200, 202):
         raise RuntimeError(f"upload of {path.name} to {case_id} failed: {r.status_code} {r.text[:300]}")
@@ -208,153 +103,13 @@ def bare_interpolation_s(bundle, repeats: int = 3) -> float:
     return best
 
 
-def leaderboard_latency(url: str, suite: str, clients: int, per_client: int) -> dict:
-    import httpx
-
-    def one_client(_):
-        out = []
-        with httpx.Client(timeout=30) as c:
-            c.get(f"{url}/api/v1/leaderboard", params={"suite": suite})  # connect + warm
-            for _ in range(per_client):
-                t0 = time.perf_counter()
-                r = c.get(f"{url}/api/v1/leaderboard",
-                          params={"suite": suite, "region": "prostate", "metric": "eps_abs_mean"})
-                out.append(time.perf_counter() - t0)
-                r.raise_for_status()
-        return out
-
-    barrier_start = time.perf_counter()
-    with ThreadPoolExecutor(clients) as ex:
-        lat = np.concatenate([np.asarray(v) for v in ex.map(one_client, range(clients))]) * 1000.0
-    wall = time.perf_counter() - barrier_start
-    return {"clients": clients, "requests": int(lat.size), "p50_ms": float(np.percentile(lat, 50)),
-            "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()), "throughput_rps": lat.size / wall}
-
-
-_WRK_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1000.0, "m": 60000.0}
-
-
-def _wrk_ms(text: str) -> float:
-    m = re.fullmatch(r"([0-9.]+)(us|ms|s|m)", text)
-    if m is None:
-        raise ValueError(f"unparsed wrk duration {text!r}")
-    return float(m.group(1)) * _WRK_UNITS[m.group(2)]
-
-
-def parse_wrk(out: str) -> dict:
-    """The figures of ``wrk --latency`` output (latency percentiles, totals, errors)."""
-    pct = {int(a): _wrk_ms(b) for a, b in re.findall(r"^\s+(50|75|90|99)%\s+(\S+)\s*$", out, re.M)}
-    lat = re.search(r"^\s+Latency\s+(\S+)\s+(\S+)\s+(\S+)", out, re.M)
-    total = re.search(r"^\s+(\d+) requests in ([0-9.]+)(\w+)", out, re.M)
-    rps = re.search(r"^Requests/sec:\s+([0-9.]+)", out, re.M)
-    if len(pct) != 4 or lat is None or total is None or rps is None:
-        raise ValueError("unparsed wrk output:\n" + out)
-    sock = re.search(r"Socket errors: connect (\d+), read (\d+), write (\d+), timeout (\d+)", out)
-    non2xx = re.search(r"Non-2xx or 3xx responses: (\d+)", out)
-    return {"requests": int(total.group(1)), "p50_ms": pct[50], "p75_ms": pct[75], "p90_ms": pct[90],
-            "p99_ms": pct[99], "mean_ms": _wrk_ms(lat.group(1)), "max_ms": _wrk_ms(lat.group(3)),
-            "throughput_rps": float(rps.group(1)),
-            "socket_errors": sum(int(x) for x in sock.groups()) if sock else 0,
-            "non_2xx": int(non2xx.group(1)) if non2xx else 0}
-
-
-def wrk_latency(url: str, clients: int, threads: int, duration_s: int) -> dict | None:
-    """``wrk`` (C, epoll, closed loop like the Python client) against one URL; None without wrk."""
-    exe = shutil.which("wrk")
-    if exe is None:
-        return None
-    cmd = [exe, f"-t{threads}", f"-c{clients}", f"-d{duration_s}s", "--timeout", "10s", "--latency", url]
-    out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 60, check=True).stdout
-    res = {"clients": clients, "threads": threads, "duration_s": duration_s, **parse_wrk(out)}
-    if res["socket_errors"] or res["non_2xx"]:
-        raise RuntimeError(f"wrk saw errors, its figures are not latencies of good responses:\n{out}")
-    return res
-
-
-class CpuMeter:
-    """CPU seconds spent during a block by the server (psutil), this process (the Python client's
-    threads) and finished child processes (wrk)."""
-
-    def __init__(self, server_pid: int):
-        import psutil
-
-        self.server = psutil.Process(server_pid)
-
-    def _now(self) -> tuple[float, float, float]:
-        import resource
-
-        st = self.server.cpu_times()
-        ch = resource.getrusage(resource.RUSAGE_CHILDREN)
-        return st.user + st.system, time.process_time(), ch.ru_utime + ch.ru_stime
-
-    def __enter__(self):
-        self.t0 = self._now()
-        return self
-
-    def __exit__(self, *exc):
-        s, me, ch = (b - a for a, b in zip(self.t0, self._now()))
-        self.server_s, self.python_client_s, self.child_s = s, me, ch
-
-
-def _with_cpu(res: dict, meter: CpuMeter, client_s: float) -> dict:
-    n = res["requests"]
-    return {**res, "server_cpu_ms_per_request": 1000.0 * meter.server_s / n,
-            "client_cpu_ms_per_request": 1000.0 * client_s / n}
-
-
-def leaderboard_phase(url: str, suite: str, cfg: "PerfConfig", server_pid: int) -> dict:
-    """One URL, measured by the Python client (1 and N threads) and, when installed, by wrk (N connections),
-    with the CPU time the server and the load generator spent per request."""
-    import httpx
-
-    params = {"suite": suite, "region": "prostate", "metric": "eps_abs_mean"}
-    full = str(httpx.URL(f"{url}/api/v1/leaderboard", params=params))
-    out = {"url_path": full[len(url):], "cpu_count": os.cpu_count()}
-    with CpuMeter(server_pid) as m:
-        res = leaderboard_latency(url, suite, 1, 50)
-    out["python_client_single"] = _with_cpu(res, m, m.python_client_s)
-    with CpuMeter(server_pid) as m:
-        res = leaderboard_latency(url, suite, cfg.clients, cfg.requests_per_client)
-    out["python_client"] = _with_cpu(res, m, m.python_client_s)
-    with CpuMeter(server_pid) as m:
-        w = wrk_latency(full, cfg.clients, cfg.wrk_threads, cfg.wrk_duration_s)
-    out["wrk"] = _with_cpu(w, m, m.child_s) if w is not None else {"skipped": "wrk not installed (apt-get install wrk)"}
-    out["note"] = ("python_client: N GIL-bound Python threads (httpx) on the same cores as the server, so its "
-                   "latency includes the client's own CPU time and GIL queueing (compare client_cpu_ms_per_request "
-                   "with server_cpu_ms_per_request); wrk: a C load generator with N connections. Same server, "
-                   "same URL, run one after the other.")
-    return out
-
-
-def _wait_scored(client, url: str, ids: list[int], timeout_s: float = 600) -> dict[int, dict]:
-    """Poll gently: the embedded worker shares the server process (and its GIL) with these GETs."""
-    done: dict[int, dict] = {}
-    t_end = time.monotonic() + timeout_s
-    while len(done) < len(ids) and time.monotonic() < t_end:
-        for sid in ids:
-            if sid in done:
-                continue
-            s = client.get(f"{url}/api/v1/submissions/{sid}").json()
-            if s["status"] not in ("scored", "failed"):
-                break  # scored in id order: the rest are not done either
-            done[sid] = s
-        time.sleep(1.0)
-    if len(done) < len(ids):
-        raise RuntimeError(f"only {len(done)} of {len(ids)} submissions finished in {timeout_s:.0f} s")
-    return done
-
-
 def _duration(sub: dict) -> float:
     from datetime import datetime
 
     return (datetime.fromisoformat(sub["finished_at"]) - datetime.fromisoformat(sub["started_at"])).total_seconds()
 
 
-def main(argv: list[str] | None = None) -> dict:
-    import httpx
-
-    from solver.bundle import write_bundle
-
+def _config(argv: list[str] | None) -> tuple[PerfConfig, argparse.Namespace]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=PerfConfig.out)
     p.add_argument("--quick", action="store_true", help="small grids only (a smoke run, not the figures)")
@@ -368,6 +123,99 @@ def main(argv: list[str] | None = None) -> dict:
     elif args.only == "leaderboard":
         # The board's content does not depend on the grid size: small cases keep the set-up short.
         cfg = PerfConfig(sizes=[(32, 32, 24), (36, 36, 24), (40, 40, 28)], uploads=2, big_uploads=2, out=args.out)
+    return cfg, args
+
+
+def _write_cases(cfg: PerfConfig, data: Path) -> dict:
+    """One hidden analytic case per size, and a public one of the largest size; {case_id: bundle} of the hidden."""
+    from solver.bundle import write_bundle
+
+    bundles = {}
+    for size in cfg.sizes:
+        cid = "perf-{}x{}x{}".format(*size)
+        b = make_case(size, cid, "perf-hidden", "hidden")
+        write_bundle(data / "cases" / "perf-hidden" / f"{cid}.h5", b)
+        bundles[cid] = b
+    pub = make_case(cfg.sizes[-1], "perf-public", "perf-public", "public")
+    write_bundle(data / "cases" / "perf-public" / "perf-public.h5", pub)
+    return bundles
+
+
+def _field_files(cfg: PerfConfig, bundles: dict, big: str, tmp: Path) -> dict[str, list[Path]]:
+    """Fields: exact inverse (+ a small distinct offset per upload so that none is a duplicate)."""
+    files: dict[str, list[Path]] = {}
+    for cid, b in list(bundles.items()) + [("perf-public", None)]:
+        inv = (bundles[big] if b is None else b).inverse
+        files[cid] = []
+        for k in range(cfg.big_uploads if cid == big else cfg.uploads):
+            fp = tmp / f"{cid}-{k}.npy"
+            np.save(fp, (inv + np.float32(0.01 * k)).astype(np.float32))
+            files[cid].append(fp)
+    return files
+
+
+def _upload_phase(env: dict, tmp: Path, token: str, files: dict[str, list[Path]], big: str) -> tuple[dict, dict]:
+    """Phase 1: every upload with no worker in the server; MB/s and RSS growth of the big ones, and the ids."""
+    import httpx
+
+    up = {"file_MB": files[big][0].stat().st_size / 1e6, "runs": []}
+    ids: dict[str, list[int]] = {}
+    with Server({**env, "PHYSREG_EMBEDDED_WORKER": "false"}, tmp / "server-upload.log") as srv, \
+            httpx.Client(timeout=120) as client:
+        for cid in files:
+            if cid not in (big, "perf-public"):
+                ids[cid] = [upload(client, srv.url, token, cid, fp, "exact")[1]["id"] for fp in files[cid]]
+        ids[big] = []
+        for fp in files[big]:
+            with RssSampler(srv.proc.pid) as rss:
+                dt, body = upload(client, srv.url, token, big, fp, "exact")
+            ids[big].append(body["id"])
+            up["runs"].append({"seconds": dt, "MBps": fp.stat().st_size / 1e6 / dt,
+                               "rss_base_MB": rss.base / 1e6, "rss_growth_MB": (rss.peak - rss.base) / 1e6,
+                               "rss_growth_over_file": (rss.peak - rss.base) / fp.stat().st_size})
+        ids["perf-public"] = [upload(client, srv.url, token, "perf-public", fp, "exact")[1]["id"]
+                              for fp in files["perf-public"][:2]]
+    warm = up["runs"][1:] or up["runs"]
+    up["MBps_median"] = float(np.median([r["MBps"] for r in warm]))
+    up["rss_growth_over_file_max"] = float(max(r["rss_growth_over_file"] for r in up["runs"]))
+    up["note"] = "MB/s: median without the first upload (imports); RSS: max over all uploads (later ones " \
+        "reuse memory the allocator kept from the first)"
+    return up, ids
+
+
+def _scoring_rows(bundles: dict, ids: dict, done: dict) -> list[dict]:
+    """Per hidden case: the API's scoring times against a bare interpolation of the same field."""
+    rows = []
+    for cid, b in bundles.items():
+        times = [_duration(done[i]) for i in ids[cid]]
+        warm = float(np.median(times[1:])) if len(times) > 1 else times[0]
+        bare = bare_interpolation_s(b)
+        rows.append({"case": cid, "voxels": b.grid.n_voxels, "score_s_first": times[0], "score_s_all": times,
+                     "score_s_warm": warm, "bare_map_coordinates_s": bare, "ratio_warm_over_bare": warm / bare})
+    return rows
+
+
+def _scoring_and_board_phases(cfg: PerfConfig, env: dict, tmp: Path, bundles: dict, ids: dict, results: dict) -> None:
+    """Phases 2 and 3: the embedded worker scores after a restart (its start-up sweep picks the uploads up),
+    then the leaderboard under load on the same server."""
+    import httpx
+
+    with Server(env, tmp / "server-score.log") as srv, httpx.Client(timeout=60) as client:
+        done = wait_scored(client, srv.url, [i for v in ids.values() for i in v])
+        failed = {i: d["error"] for i, d in done.items() if d["status"] != "scored"}
+        if failed:
+            raise RuntimeError(f"scoring failed: {failed}")
+        results["scoring"] = _scoring_rows(bundles, ids, done)
+        results["scoring_public_with_diagnostics_s"] = [_duration(done[i]) for i in ids["perf-public"]]
+        pub_scores = done[ids["perf-public"][0]]["scores"] or {}
+        results["public_exact_inverse_eps_abs_mean_mm"] = pub_scores.get("domain", {}).get("eps_abs", {}).get("mean")
+        results["diagnostic_warnings_on_exact_inverse"] = [done[i]["warnings"] for i in ids["perf-public"]]
+        results["leaderboard"] = leaderboard_phase(srv.url, "perf-hidden", cfg, srv.proc.pid)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    """Run the phases (or ``--only`` one), write the JSON report to ``--out`` and return it."""
+    cfg, args = _config(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)
     results: dict = {"config": asdict(cfg), "targets": TARGETS, "cpu_count": os.cpu_count(),
@@ -377,80 +225,15 @@ def main(argv: list[str] | None = None) -> dict:
         data = tmp / "data"
         env = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{data / 'physreg.db'}",
                "PHYSREG_BROKER_URL": "", "PHYSREG_SUBMISSIONS_PER_DAY": "0", "PHYSREG_TRUTH_CACHE_SIZE": "2"}
-        bundles = {}
-        for size in cfg.sizes:
-            cid = "perf-{}x{}x{}".format(*size)
-            b = make_case(size, cid, "perf-hidden", "hidden")
-            write_bundle(data / "cases" / "perf-hidden" / f"{cid}.h5", b)
-            bundles[cid] = b
+        bundles = _write_cases(cfg, data)
         big = "perf-{}x{}x{}".format(*cfg.sizes[-1])
-        pub = make_case(cfg.sizes[-1], "perf-public", "perf-public", "public")
-        write_bundle(data / "cases" / "perf-public" / "perf-public.h5", pub)
-        del pub
         data.mkdir(exist_ok=True)
-        token = _cli(env, "admin", "create-team", "perf").splitlines()[-1]
+        token = cli(env, "admin", "create-team", "perf").splitlines()[-1]
         if args.only == "leaderboard":
             return _leaderboard_only(cfg, results, env, tmp, bundles, token)
-
-        # Fields: exact inverse (+ a small distinct offset per upload so that none is a duplicate).
-        files: dict[str, list[Path]] = {}
-        for cid, b in list(bundles.items()) + [("perf-public", None)]:
-            inv = (bundles[big] if b is None else b).inverse
-            files[cid] = []
-            for k in range(cfg.big_uploads if cid == big else cfg.uploads):
-                fp = tmp / f"{cid}-{k}.npy"
-                np.save(fp, (inv + np.float32(0.01 * k)).astype(np.float32))
-                files[cid].append(fp)
-
-        # Phase 1: uploads, no worker in the server.
-        up = {"file_MB": files[big][0].stat().st_size / 1e6, "runs": []}
-        ids: dict[str, list[int]] = {}
-        with Server({**env, "PHYSREG_EMBEDDED_WORKER": "false"}, tmp / "server-upload.log") as srv, \
-                httpx.Client(timeout=120) as client:
-            for cid in bundles:
-                if cid == big:
-                    continue
-                ids[cid] = [upload(client, srv.url, token, cid, fp, "exact")[1]["id"] for fp in files[cid]]
-            ids[big] = []
-            for k, fp in enumerate(files[big]):
-                with RssSampler(srv.proc.pid) as rss:
-                    dt, body = upload(client, srv.url, token, big, fp, "exact")
-                ids[big].append(body["id"])
-                up["runs"].append({"seconds": dt, "MBps": fp.stat().st_size / 1e6 / dt,
-                                   "rss_base_MB": rss.base / 1e6, "rss_growth_MB": (rss.peak - rss.base) / 1e6,
-                                   "rss_growth_over_file": (rss.peak - rss.base) / fp.stat().st_size})
-            ids["perf-public"] = [upload(client, srv.url, token, "perf-public", fp, "exact")[1]["id"]
-                                  for fp in files["perf-public"][:2]]
-        warm = up["runs"][1:] or up["runs"]
-        up["MBps_median"] = float(np.median([r["MBps"] for r in warm]))
-        up["rss_growth_over_file_max"] = float(max(r["rss_growth_over_file"] for r in up["runs"]))
-        up["note"] = "MB/s: median without the first upload (imports); RSS: max over all uploads (later ones " \
-            "reuse memory the allocator kept from the first)"
-        results["upload"] = up
-
-        # Phase 2: scoring by the embedded worker after a restart (its start-up sweep picks them up).
-        with Server(env, tmp / "server-score.log") as srv, httpx.Client(timeout=60) as client:
-            all_ids = [i for v in ids.values() for i in v]
-            done = _wait_scored(client, srv.url, all_ids)
-            failed = {i: d["error"] for i, d in done.items() if d["status"] != "scored"}
-            if failed:
-                raise RuntimeError(f"scoring failed: {failed}")
-            scoring = []
-            for cid, b in bundles.items():
-                times = [_duration(done[i]) for i in ids[cid]]
-                bare = bare_interpolation_s(b)
-                scoring.append({"case": cid, "voxels": b.grid.n_voxels, "score_s_first": times[0],
-                                "score_s_all": times,
-                                "score_s_warm": float(np.median(times[1:])) if len(times) > 1 else times[0],
-                                "bare_map_coordinates_s": bare,
-                                "ratio_warm_over_bare": (float(np.median(times[1:])) if len(times) > 1 else times[0]) / bare})
-            results["scoring"] = scoring
-            pub_times = [_duration(done[i]) for i in ids["perf-public"]]
-            results["scoring_public_with_diagnostics_s"] = pub_times
-            pub_scores = done[ids["perf-public"][0]]["scores"] or {}
-            results["public_exact_inverse_eps_abs_mean_mm"] = pub_scores.get("domain", {}).get("eps_abs", {}).get("mean")
-            results["diagnostic_warnings_on_exact_inverse"] = [done[i]["warnings"] for i in ids["perf-public"]]
-            results["leaderboard"] = leaderboard_phase(srv.url, "perf-hidden", cfg, srv.proc.pid)
+        files = _field_files(cfg, bundles, big, tmp)
+        results["upload"], ids = _upload_phase(env, tmp, token, files, big)
+        _scoring_and_board_phases(cfg, env, tmp, bundles, ids, results)
     big_row = results["scoring"][-1]
     results["verdict"] = {
         "score_s_2_5M": big_row["score_s_warm"] <= TARGETS["score_s_2_5M"],
@@ -494,7 +277,7 @@ def _leaderboard_only(cfg: PerfConfig, results: dict, env: dict, tmp: Path, bund
                 fp = tmp / f"{cid}-{k}.npy"
                 np.save(fp, (b.inverse + np.float32(0.01 * k)).astype(np.float32))
                 ids.append(upload(client, srv.url, token, cid, fp, f"exact-{k}")[1]["id"])
-        done = _wait_scored(client, srv.url, ids, timeout_s=300)
+        done = wait_scored(client, srv.url, ids, timeout_s=300)
         failed = {i: d["error"] for i, d in done.items() if d["status"] != "scored"}
         if failed:
             raise RuntimeError(f"scoring failed: {failed}")

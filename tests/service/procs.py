@@ -1,101 +1,27 @@
 """Real server processes for fault tests: start ``physreg serve`` in its own session, find its
-scoring child, SIGKILL it, and hold a scoring attempt open while a process is killed."""
+scoring child, SIGKILL it, and hold a scoring attempt open while a process is killed.
+
+The process helpers are :mod:`benchmarks.live`'s (re-exported here); this module adds the fault-test
+only ones: the scoring child, and database locks that hold an attempt in ``scoring``."""
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from contextlib import contextmanager
-from pathlib import Path
 
 import httpx
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
+from benchmarks import live
+from benchmarks.live import Server, free_port, physreg_cmd, session_members
+
+__all__ = ["Server", "free_port", "physreg_cmd", "scores_locked", "scoring_child", "session_members",
+           "sqlite_write_locked", "upload"]
 
 
-def physreg_cmd() -> list[str]:
-    exe = Path(sys.executable).parent / "physreg"
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "physreg"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """``physreg serve`` on a free loopback port, in a new session (its pid is the session id)."""
-
-    def __init__(self, env: dict, log_path: Path):
-        self.env, self.log_path, self.port = env, log_path, free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen | None = None
-
-    def start(self, timeout_s: float = 60.0) -> "Server":
-        with open(self.log_path, "ab") as logf:
-            self.proc = subprocess.Popen([*physreg_cmd(), "serve", "--host", "127.0.0.1", "--port", str(self.port),
-                                          "--no-demo"], cwd=REPO, env={**os.environ, **self.env},
-                                         stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited ({self.proc.returncode}):\n{self.log()}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise RuntimeError(f"server not ready in {timeout_s} s:\n{self.log()}")
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")[-4000:]
-
-    def kill(self) -> None:
-        """SIGKILL the server process alone (not its children)."""
-        os.kill(self.proc.pid, signal.SIGKILL)
-        self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc is None:
-            return
-        for sig, wait in ((signal.SIGTERM, 20), (signal.SIGKILL, 10)):
-            try:
-                os.killpg(self.proc.pid, sig)
-            except ProcessLookupError:
-                return
-            try:
-                self.proc.wait(wait)
-                if not session_members(self.proc.pid):
-                    return
-            except subprocess.TimeoutExpired:
-                continue
-
-    def __enter__(self) -> "Server":
-        return self.start()
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-def session_members(sid: int) -> list[int]:
-    """Pids of live (non-zombie) processes in session ``sid``."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            rest = (d / "stat").read_bytes().rsplit(b")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        if int(rest[3]) == sid and rest[0] not in (b"Z", b"X"):  # fields 3 (state) and 6 (session)
-            out.append(int(d.name))
-    return out
+def upload(url: str, token: str, case_id: str, field: np.ndarray, method: str, timeout: float = 60.0):
+    """POST ``field`` (an array, sent as .npy) as ``method`` in a client of its own; the httpx Response."""
+    with httpx.Client(timeout=timeout) as client:
+        return live.upload(client, url, token, case_id, live.npy_bytes(field), method)
 
 
 def scoring_child(server_pid: int, timeout_s: float = 30.0) -> int:
@@ -112,16 +38,6 @@ def scoring_child(server_pid: int, timeout_s: float = 30.0) -> int:
                 continue
         time.sleep(0.05)
     raise AssertionError("no scoring child process")
-
-
-def upload(url: str, token: str, case_id: str, field: np.ndarray, method: str, timeout: float = 60.0):
-    import io
-
-    buf = io.BytesIO()
-    np.save(buf, field)
-    return httpx.post(f"{url}/api/v1/cases/{case_id}/submissions", headers={"Authorization": f"Bearer {token}"},
-                      files={"field": ("field.npy", buf.getvalue(), "application/octet-stream")},
-                      data={"method": method}, timeout=timeout)
 
 
 @contextmanager

@@ -86,7 +86,7 @@ def test_heartbeat_beats_only_for_its_own_attempt(db, settings):
 @pytest.fixture
 def world(fresh_db, data_dir, tmp_path):
     """A case on disk, a team, and the environment of ``physreg serve`` on this database."""
-    from benchmarks.service_perf import make_case
+    from benchmarks.synthetic import make_case
     from solver.bundle import BundleReader, write_bundle
 
     url, factory = fresh_db
@@ -149,7 +149,7 @@ def test_killed_scoring_child_is_retaken_at_once(world):
         assert httpx.get(server.url + "/healthz").status_code == 200
         assert scoring_child(server.proc.pid) != child  # a new child took over
     _assert_scored_once(world, sid, attempts=2)
-    assert waited < 30, server.log()
+    assert waited < 30, server.log_text()
 
 
 def test_hung_scoring_child_is_killed_after_its_lease_and_retaken(world):
@@ -180,7 +180,7 @@ def test_killed_api_leaves_no_process_and_a_restart_retakes_at_once(world):
     t0 = time.monotonic()
     with Server(world["env"], world["tmp"] / "b.log") as again:
         wait_for(lambda: _sub(world, sid).status in ("scored", "failed"), timeout=30)
-    assert time.monotonic() - t0 < 30, again.log()
+    assert time.monotonic() - t0 < 30, again.log_text()
     _assert_scored_once(world, sid, attempts=2)
 
 
@@ -271,7 +271,7 @@ def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, red
         assert [c for c, _, _ in results] == [202] * 8
         # The event loop never waits on the broker: before, each upload blocked it ~1.5 s (8 uploads: /healthz
         # stalled 7.7 s here); the margins leave room for a loaded 2-core machine.
-        assert max(health) < 2.0, (max(health), server.log())
+        assert max(health) < 2.0, (max(health), server.log_text())
         assert max(t for _, _, t in results) < 8.0
         ids = [i for _, i, _ in results]
         wait_for(lambda: all(_sub(world, i).status in ("scored", "failed") for i in ids), timeout=60)
