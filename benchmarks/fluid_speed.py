@@ -21,7 +21,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from .methods.fluid import FluidParams, FluidState, _warp
+from .methods.fluid import FluidParams, FluidState, warp
 
 
 def images(size_xyz, spacing=2.0, seed=0):
@@ -32,7 +32,7 @@ def images(size_xyz, spacing=2.0, seed=0):
     moving /= moving.std()
     u = np.stack([ndimage.gaussian_filter(rng.normal(size=shape), 8.0) for _ in range(3)], -1)
     u *= 2.0 * spacing / np.abs(u).max()
-    fixed = _warp(moving, np.moveaxis(u, -1, 0), (spacing,) * 3)
+    fixed = warp(moving, np.moveaxis(u, -1, 0), (spacing,) * 3)
     return fixed.astype(np.float32), moving.astype(np.float32)
 
 

@@ -5,8 +5,8 @@ Degrees of freedom are node-interleaved, ``dof = 3 * node + component``, which i
 ordering of scikit-fem's ``Basis(mesh, ElementVector(ElementTetP1()))`` (checked in the tests).
 Meshes are ``nodes (N, 3)`` float64 and ``tets (M, 4)`` integer arrays, in physical mm.
 
-This module is the engine's API: the solver (solver.linsolve), the mesh checks
-(solver.meshcheck) and the P1 kernels (solver.p1) are re-exported here.
+This module is the engine's API (``__all__``): the solver (solver.linsolve), the mesh checks
+(solver.meshcheck) and the P1 kernels (solver.p1) are re-exported here, so callers need one import.
 """
 from __future__ import annotations
 
@@ -16,10 +16,19 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from solver.linsolve import (ConvergenceError, SolveInfo, SolverSettings, rigid_body_modes,  # noqa: F401
-                             single_thread_blas, solve_elasticity)
-from solver.meshcheck import mesh_quality, min_jacobian  # noqa: F401
-from solver.p1 import BLOCK, _gradients_soa, orient_tets, shape_gradients, signed_volumes  # noqa: F401
+from solver.linsolve import (ConvergenceError, SolveInfo, SolverSettings, rigid_body_modes, single_thread_blas,
+                             solve_elasticity)
+from solver.meshcheck import mesh_quality, min_jacobian
+from solver.p1 import BLOCK, gradients_soa, orient_tets, shape_gradients, signed_volumes
+
+# The engine's API: this module's own names, and those of the solver, mesh checks and P1 kernels.
+__all__ = [
+    "BLOCK", "LOCKING_NU", "ConvergenceError", "SolveInfo", "SolverSettings", "SparsityPattern",
+    "assemble_blocks", "assemble_elasticity", "assemble_elasticity_skfem", "element_stiffness_blocks",
+    "face_area_normals", "lame_parameters", "locking_warning", "mesh_quality", "min_jacobian", "orient_tets",
+    "per_element", "pressure_load", "rigid_body_modes", "shape_gradients", "signed_volumes", "single_thread_blas",
+    "solve_elasticity", "sparsity_pattern",
+]
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +71,8 @@ def locking_warning(nu_values) -> str | None:
 
 # -- assembly ----------------------------------------------------------------------------------
 
-def _per_element(value, n: int, name: str) -> np.ndarray:
+def per_element(value, n: int, name: str) -> np.ndarray:
+    """A material parameter as one float64 per element (n,): a scalar is broadcast; ValueError on a wrong shape."""
     a = np.asarray(value, dtype=np.float64)
     if a.ndim == 0:
         return np.full(n, float(a))
@@ -124,8 +134,8 @@ def element_stiffness_blocks(nodes: np.ndarray, tets: np.ndarray, lam, mu) -> np
     K[(i,a),(j,b)] = V (lam g_i[a] g_j[b] + mu (g_i[b] g_j[a] + delta_ab g_i . g_j)).
     """
     M = len(tets)
-    lam = _per_element(lam, M, "lam")
-    mu = _per_element(mu, M, "mu")
+    lam = per_element(lam, M, "lam")
+    mu = per_element(mu, M, "mu")
     G, vol = shape_gradients(nodes, tets)
     V = np.abs(vol)
     Ke = np.einsum("e,eia,ejb->eijab", lam * V, G, G)
@@ -147,11 +157,11 @@ def assemble_elasticity(nodes, tets, lam, mu, pattern: SparsityPattern | None = 
     nodes = np.asarray(nodes, dtype=np.float64)
     tets = np.asarray(tets)
     M, N = len(tets), len(nodes)
-    lam = _per_element(lam, M, "lam")
-    mu = _per_element(mu, M, "mu")
+    lam = per_element(lam, M, "lam")
+    mu = per_element(mu, M, "mu")
     if pattern is None:
         pattern = sparsity_pattern(tets, N)
-    G, vol = _gradients_soa(nodes, tets)
+    G, vol = gradients_soa(nodes, tets)
     V = np.abs(vol)
     return assemble_blocks(pattern, G, G, lam * V, mu * V, mu * V)
 
@@ -205,8 +215,8 @@ def assemble_elasticity_skfem(nodes, tets, lam, mu) -> sp.csr_matrix:
     basis = Basis(mesh, ElementVector(ElementTetP1()), intorder=0)
     M = len(tets)
     nqp = basis.X.shape[1]
-    lam_q = np.repeat(_per_element(lam, M, "lam")[:, None], nqp, axis=1)
-    mu_q = np.repeat(_per_element(mu, M, "mu")[:, None], nqp, axis=1)
+    lam_q = np.repeat(per_element(lam, M, "lam")[:, None], nqp, axis=1)
+    mu_q = np.repeat(per_element(mu, M, "mu")[:, None], nqp, axis=1)
 
     @BilinearForm
     def form(u, v, w):

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from solver.fem import SparsityPattern, _per_element, assemble_blocks, face_area_normals, sparsity_pattern
-from solver.p1 import BLOCK, _gradients_soa
+from solver.fem import SparsityPattern, per_element, assemble_blocks, face_area_normals, sparsity_pattern
+from solver.p1 import BLOCK, gradients_soa
 
 log = logging.getLogger(__name__)
 
@@ -64,9 +64,9 @@ class NeoHookean:
         self.nodes = np.asarray(nodes, dtype=np.float64)
         self.tets = np.asarray(tets)
         M = len(self.tets)
-        self.lam = _per_element(lam, M, "lam")
-        self.mu = _per_element(mu, M, "mu")
-        self.G, vol = _gradients_soa(self.nodes, self.tets)
+        self.lam = per_element(lam, M, "lam")
+        self.mu = per_element(mu, M, "mu")
+        self.G, vol = gradients_soa(self.nodes, self.tets)
         self.V = np.abs(vol)
         self.tT = np.asarray(self.tets, dtype=np.int64).T
         self.pattern = pattern if pattern is not None else sparsity_pattern(self.tets, len(self.nodes))

@@ -106,7 +106,7 @@ def _to_tuple(opt):
     return opt
 
 
-def _node_blocked(free: np.ndarray) -> bool:
+def node_blocked(free: np.ndarray) -> bool:
     """True when the free dofs are whole nodes (all 3 components), in node order."""
     if len(free) == 0 or len(free) % 3:
         return False
@@ -264,7 +264,7 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
                 if nodes is None:
                     raise ValueError("amg-cg with rigid-body modes needs the mesh nodes")
                 B = rigid_body_modes(nodes)[free]
-            blocked = _node_blocked(free)
+            blocked = node_blocked(free)
             info.amg_node_blocks = blocked
             ml = amg_hierarchy(A, B, settings, blocked)
             times["amg_setup"] = time.perf_counter() - t

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver.p1 import BLOCK, _block_gradients, signed_volumes
+from solver.p1 import BLOCK, block_gradients, signed_volumes
 
 _EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 
@@ -30,7 +30,7 @@ def mesh_quality(nodes, tets) -> dict:
             X = xT[:, tT[:, sl]]
             d = X[:, 1:, :] - X[:, :1, :]
             g = G[:, :, : X.shape[2]]
-            v = _block_gradients(d, g)
+            v = block_gradients(d, g)
             vol[sl] = v
             gn = np.sqrt((g ** 2).sum(axis=0))             # (4, m) = area_k / (3 |V|)
             # the edge (i, j) is shared by the faces opposite k and l; grad(lambda_k) is an inward

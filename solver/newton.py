@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict, Field
 
 from solver.hyperelastic import NeoHookean, follower_pressure
-from solver.linsolve import (ConvergenceError, SolverSettings, _node_blocked, amg_hierarchy, pcg, preconditioner,
+from solver.linsolve import (ConvergenceError, SolverSettings, node_blocked, amg_hierarchy, pcg, preconditioner,
                              rigid_body_modes, single_thread_blas)
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ class _Amg:
     def __init__(self, prob: _Problem, s: NewtonSettings):
         self.s, self.ml, self.base_iters, self.stale = s, None, None, False
         self.B = rigid_body_modes(prob.model.nodes)[prob.free] if s.linear.use_rigid_body_modes else None
-        self.blocked = _node_blocked(prob.free)
+        self.blocked = node_blocked(prob.free)
         self.setups, self.reuses, self.setup_s, self.solve_s, self.iterations = 0, 0, 0.0, 0.0, 0
 
     def _setup(self, A):

@@ -1,7 +1,7 @@
 """P1 tetrahedron kernels shared by assembly, point location and mesh checks.
 
 Structure-of-arrays layout (component, vertex, element), computed in blocks of BLOCK elements so
-temporaries stay in cache: 2.5-7x faster than whole-array passes at 2M tets, measured here.
+temporaries stay in cache (benchmarks/solver_scaling.py measures the assembly).
 """
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 BLOCK = 65536  # elements per block of the elementwise kernels: keeps temporaries in cache
 
 
-def _gradients_soa(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def gradients_soa(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Barycentric gradients as G (3, 4, M) (component, vertex, element) and signed volumes (M,).
 
     Every operation runs over contiguous vectors, in blocks of BLOCK elements.
@@ -25,11 +25,11 @@ def _gradients_soa(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.
             sl = slice(s, min(s + BLOCK, M))
             X = xT[:, tT[:, sl]]              # (3, 4, m)
             d = X[:, 1:, :] - X[:, :1, :]     # d[r, c] = x_{c+1}[r] - x_0[r] = D[r, c]
-            vol[sl] = _block_gradients(d, G[:, :, sl])
+            vol[sl] = block_gradients(d, G[:, :, sl])
     return G, vol
 
 
-def _block_gradients(d: np.ndarray, G: np.ndarray) -> np.ndarray:
+def block_gradients(d: np.ndarray, G: np.ndarray) -> np.ndarray:
     """Fill G (3, 4, m) from the edge matrices d (3, 3, m); return signed volumes (m,)."""
     a, b, c = d[0, 0], d[0, 1], d[0, 2]
     e, f, g = d[1, 0], d[1, 1], d[1, 2]
@@ -55,7 +55,7 @@ def _block_gradients(d: np.ndarray, G: np.ndarray) -> np.ndarray:
 
 def shape_gradients(nodes: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gradients of the 4 barycentric functions, G (M, 4, 3), and signed volumes (M,)."""
-    G, vol = _gradients_soa(nodes, tets)
+    G, vol = gradients_soa(nodes, tets)
     return np.ascontiguousarray(G.transpose(2, 1, 0)), vol
 
 def signed_volumes(nodes, tets) -> np.ndarray:

@@ -32,9 +32,9 @@ class _Geometry:
     """
 
     def __init__(self, x: np.ndarray, tets: np.ndarray):
-        from solver.p1 import _gradients_soa
+        from solver.p1 import gradients_soa
 
-        G, vol = _gradients_soa(x, tets)                      # G[b, a] = d lambda_a / d x_b
+        G, vol = gradients_soa(x, tets)                      # G[b, a] = d lambda_a / d x_b
         self.T = np.ascontiguousarray(G[:, 1:].transpose(1, 0, 2))  # (3 a, 3 b, M)
         X = np.asarray(x, dtype=np.float64).T[:, np.asarray(tets).T]  # (3, 4, M)
         self.x0 = np.ascontiguousarray(X[:, 0])

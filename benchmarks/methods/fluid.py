@@ -44,7 +44,7 @@ def _grad(a: np.ndarray, spacing) -> list[np.ndarray]:
     return [gx, gy, gz]
 
 
-def _warp(img: np.ndarray, u: np.ndarray, spacing) -> np.ndarray:
+def warp(img: np.ndarray, u: np.ndarray, spacing) -> np.ndarray:
     """img(y + u(y)) with u component-first (3, Z, Y, X), index-frame mm; trilinear, border values beyond."""
     nz, ny, nx = img.shape
     dt = img.dtype
@@ -56,7 +56,7 @@ def _warp(img: np.ndarray, u: np.ndarray, spacing) -> np.ndarray:
 
 def compose(base: np.ndarray, inc: np.ndarray, spacing) -> np.ndarray:
     """(φ_base ∘ φ_inc) − id:  inc(y) + base(y + inc(y)), component-first index frame."""
-    return inc + np.stack([_warp(base[c], inc, spacing) for c in range(3)])
+    return inc + np.stack([warp(base[c], inc, spacing) for c in range(3)])
 
 
 def det_i_plus(D: list[list[np.ndarray]]) -> np.ndarray:
@@ -82,12 +82,12 @@ class FluidState:
         self.regrids = 0
 
     def _resampled(self) -> np.ndarray:
-        return _warp(self.M, self.base, self.spacing) if np.any(self.base) else self.M
+        return warp(self.M, self.base, self.spacing) if np.any(self.base) else self.M
 
     def step(self) -> float:
         """One iteration; returns the mean squared intensity difference before it."""
         sp, p = self.spacing, self.p
-        W = _warp(self.Mcur, self.u, sp)
+        W = warp(self.Mcur, self.u, sp)
         diff = W - self.F
         mse = float(np.mean(diff * diff, dtype=np.float64))
         if mse > self.last_mse:
