@@ -164,11 +164,12 @@ def _upload_phase(env: dict, tmp: Path, token: str, files: dict[str, list[Path]]
             httpx.Client(timeout=120) as client:
         for cid in files:
             if cid not in (big, "perf-public"):
-                ids[cid] = [upload(client, srv.url, token, cid, fp, "exact")[1]["id"] for fp in files[cid]]
+                ids[cid] = [upload(client, srv.url, token, cid, fp, f"exact-{k}")[1]["id"]
+                            for k, fp in enumerate(files[cid])]
         ids[big] = []
-        for fp in files[big]:
+        for k, fp in enumerate(files[big]):
             with RssSampler(srv.proc.pid) as rss:
-                dt, body = upload(client, srv.url, token, big, fp, "exact")
+                dt, body = upload(client, srv.url, token, big, fp, f"exact-{k}")
             ids[big].append(body["id"])
             up["runs"].append({"seconds": dt, "MBps": fp.stat().st_size / 1e6 / dt,
                                "rss_base_MB": rss.base / 1e6, "rss_growth_MB": (rss.peak - rss.base) / 1e6,
