@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from solver.linsolve import (ConvergenceError, SolveInfo, SolverSettings, rigid_body_modes, single_thread_blas,
-                             solve_elasticity)
+from solver.amg import rigid_body_modes
+from solver.linsolve import ConvergenceError, SolveInfo, SolverSettings, single_thread_blas, solve_elasticity
 from solver.meshcheck import mesh_quality, min_jacobian
 from solver.p1 import BLOCK, gradients_soa, orient_tets, shape_gradients, signed_volumes
 

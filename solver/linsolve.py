@@ -1,6 +1,9 @@
 """Linear solve of the condensed elasticity system: AMG-preconditioned CG (pyamg smoothed
-aggregation, 6 rigid-body modes as near-null space), Jacobi-CG, or a direct LU, with the true
-residual recomputed after the solve and a ConvergenceError when it is not reached."""
+aggregation, 6 rigid-body modes as near-null space: solver.amg), Jacobi-CG, or a direct LU, with the
+true residual recomputed after the solve and a ConvergenceError when it is not reached.
+
+``solve_elasticity`` = ``condense`` (Dirichlet dofs out), ``build_preconditioner``, ``iterate`` (PCG
+until the true residual is met), then the residual check."""
 from __future__ import annotations
 
 import logging
@@ -12,6 +15,8 @@ import numpy as np
 import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict
 
+from solver.amg import amg_hierarchy, node_blocked, preconditioner, rigid_body_modes
+
 log = logging.getLogger(__name__)
 
 
@@ -20,7 +25,7 @@ def single_thread_blas():
 
     The solver's BLAS work is level-1 (dots, norms in CG and pyamg) on vectors of 1e4-1e6
     entries, where OpenBLAS threads gain little and, on a loaded 2-core machine, made the
-    AMG setup + solve 2.5x slower (measured at 100k DOF: 1.9 s with 1 thread, 4.3-5.2 s with 2).
+    AMG setup and solve slower (benchmarks/solver_scaling.py measures it).
     """
     try:
         from threadpoolctl import threadpool_limits
@@ -28,21 +33,6 @@ def single_thread_blas():
         from contextlib import nullcontext
         return nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
-
-
-def rigid_body_modes(nodes) -> np.ndarray:
-    """The 6 rigid-body modes (3N, 6), node-interleaved; rotations about the centroid."""
-    x = np.asarray(nodes, dtype=np.float64)
-    x = x - x.mean(axis=0)
-    N = len(x)
-    B = np.zeros((N, 3, 6))
-    for c in range(3):
-        B[:, c, c] = 1.0
-    # rotations about z, x, y: omega x r
-    B[:, 0, 3], B[:, 1, 3] = -x[:, 1], x[:, 0]
-    B[:, 1, 4], B[:, 2, 4] = -x[:, 2], x[:, 1]
-    B[:, 0, 5], B[:, 2, 5] = x[:, 2], -x[:, 0]
-    return B.reshape(3 * N, 6)
 
 
 class SolverSettings(BaseModel):
@@ -88,6 +78,7 @@ class SolveInfo:
     n_orphan_dofs: int = 0
 
     def to_dict(self) -> dict:
+        """The fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 
@@ -97,51 +88,6 @@ class ConvergenceError(RuntimeError):
     def __init__(self, message: str, info: SolveInfo):
         super().__init__(message)
         self.info = info
-
-
-def _to_tuple(opt):
-    """pydantic turns tuples read from JSON into lists; pyamg wants (name, dict) tuples."""
-    if isinstance(opt, list) and len(opt) == 2 and isinstance(opt[0], str):
-        return (opt[0], opt[1])
-    return opt
-
-
-def node_blocked(free: np.ndarray) -> bool:
-    """True when the free dofs are whole nodes (all 3 components), in node order."""
-    if len(free) == 0 or len(free) % 3:
-        return False
-    f = free.reshape(-1, 3)
-    return bool(np.all(f[:, 0] % 3 == 0) and np.all(f[:, 1] == f[:, 0] + 1) and np.all(f[:, 2] == f[:, 0] + 2))
-
-
-def _to_candidates(opt):
-    if opt is None:
-        return None
-    return [_to_tuple(o) if o is not None else None for o in opt] if isinstance(opt, (list, tuple)) and not (
-        len(opt) == 2 and isinstance(opt[0], str)) else _to_tuple(opt)
-
-
-def _vcycle(ml, kind: str = "V"):
-    """One multigrid cycle (V or W) from a zero guess as a linear operator.
-
-    pyamg's ``aspreconditioner`` runs ``solve(maxiter=1)``, which also computes two fine-level
-    residual norms per application that a preconditioner does not need (13 % of a V-cycle at
-    300k DOF here); this calls the cycle itself and falls back to ``aspreconditioner``.
-    """
-    from scipy.sparse.linalg import LinearOperator
-
-    cycle = getattr(ml, "_MultilevelSolver__solve", None)
-    if cycle is None or len(ml.levels) < 2:
-        return ml.aspreconditioner(cycle=kind)
-
-    def apply(b):
-        b = np.ravel(b)
-        x = np.zeros_like(b)
-        cycle(0, x, b, kind, 1)
-        return x
-
-    n = ml.levels[0].A.shape[0]
-    return LinearOperator((n, n), matvec=apply, dtype=np.float64)
 
 
 def pcg(A, b, x0, tol_abs: float, maxiter: int, M=None) -> tuple[np.ndarray, int]:
@@ -173,35 +119,6 @@ def pcg(A, b, x0, tol_abs: float, maxiter: int, M=None) -> tuple[np.ndarray, int
     return x, it
 
 
-def amg_hierarchy(A, B, settings: SolverSettings, blocked: bool):
-    """pyamg smoothed-aggregation hierarchy of the condensed SPD matrix A with near-null space B.
-
-    When whole nodes are free (``blocked``), the free dofs keep the 3x3 node blocks: the setup then
-    aggregates nodes (BSR input), 25-30 % faster here, and the fine-level smoother still runs on
-    the CSR matrix (pointwise Gauss-Seidel, faster than pyamg's BSR kernels).
-    """
-    import pyamg
-
-    A_setup = sp.bsr_matrix(A, blocksize=(3, 3)) if blocked else A
-    ml = pyamg.smoothed_aggregation_solver(
-        A_setup, B=B, strength=_to_tuple(settings.strength), aggregate=_to_tuple(settings.aggregate),
-        smooth=_to_tuple(settings.smooth), presmoother=_to_tuple(settings.presmoother),
-        postsmoother=_to_tuple(settings.postsmoother), max_levels=settings.max_levels,
-        improve_candidates=_to_candidates(settings.improve_candidates),
-        max_coarse=settings.max_coarse, coarse_solver=settings.coarse_solver)
-    if blocked:
-        from pyamg.relaxation.smoothing import change_smoothers
-
-        ml.levels[0].A = A
-        change_smoothers(ml, _to_tuple(settings.presmoother), _to_tuple(settings.postsmoother))
-    return ml
-
-
-def preconditioner(ml, settings: SolverSettings):
-    """The multigrid cycle of ``settings.cycle`` as a linear operator (zero initial guess)."""
-    return _vcycle(ml, settings.cycle)
-
-
 def solve_elasticity(K, f, fixed_dofs, fixed_values, settings: SolverSettings | None = None,
                      nodes=None) -> tuple[np.ndarray, SolveInfo]:
     """Solve K u = f with u[fixed_dofs] = fixed_values; returns u (N, 3) and a SolveInfo.
@@ -215,9 +132,19 @@ def solve_elasticity(K, f, fixed_dofs, fixed_values, settings: SolverSettings | 
         return _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes)
 
 
-def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[np.ndarray, SolveInfo]:
-    settings = settings or SolverSettings()
-    t0 = time.perf_counter()
+@dataclass
+class Condensed:
+    """The free-dof system A x = b of K u = f with the Dirichlet values lifted: A = K_ff (CSR),
+    b = f_f - K_fd u_d, ``u`` the full vector (3N,) holding the Dirichlet values and zeros elsewhere."""
+    A: sp.csr_matrix
+    b: np.ndarray
+    u: np.ndarray
+    free: np.ndarray
+    n_orphan: int
+
+
+def condense(K, f, fixed_dofs, fixed_values) -> Condensed:
+    """Condense out the Dirichlet dofs; dofs of no element (an empty row) are held at 0 with a warning."""
     K = sp.csr_matrix(K)
     n = K.shape[0]
     f = np.asarray(f, dtype=np.float64).ravel()
@@ -240,15 +167,49 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
     Kf = K[free]
     b = f[free] - Kf @ u
     A = Kf[:, free].tocsr()
-    del Kf
+    return Condensed(A=A, b=b, u=u, free=free, n_orphan=int(orphan.sum()))
+
+
+def build_preconditioner(system: Condensed, settings: SolverSettings, nodes, info: SolveInfo):
+    """The CG preconditioner of ``settings.method`` for ``system.A``: an AMG cycle or Jacobi; records AMG facts in info."""
+    if settings.method == "jacobi-cg":
+        return sp.diags(1.0 / system.A.diagonal())
+    B = None
+    if settings.use_rigid_body_modes:
+        if nodes is None:
+            raise ValueError("amg-cg with rigid-body modes needs the mesh nodes")
+        B = rigid_body_modes(nodes)[system.free]
+    blocked = node_blocked(system.free)
+    info.amg_node_blocks = blocked
+    ml = amg_hierarchy(system.A, B, settings, blocked)
+    info.amg_levels = len(ml.levels)
+    info.amg_operator_complexity = float(ml.operator_complexity())
+    return preconditioner(ml, settings)
+
+
+def iterate(A, b, M, tol_abs: float, maxiter: int) -> tuple[np.ndarray, int]:
+    """PCG from zero to the true residual ||b - A x|| <= tol_abs; (x, iterations), at most maxiter.
+
+    The recursive residual can drift from the true one, so CG restarts from x until the true one is met.
+    """
+    x, iters = pcg(A, b, np.zeros(len(b)), tol_abs, maxiter, M)
+    while iters < maxiter and np.linalg.norm(b - A @ x) > tol_abs:
+        x, more = pcg(A, b, x, tol_abs, maxiter - iters, M)
+        iters += max(more, 1)
+    return x, iters
+
+
+def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[np.ndarray, SolveInfo]:
+    settings = settings or SolverSettings()
+    t0 = time.perf_counter()
+    system = condense(K, f, fixed_dofs, fixed_values)
+    n, free, A, b, u = len(system.u), system.free, system.A, system.b, system.u
     times = {"condense": time.perf_counter() - t0}
     bnorm = float(np.linalg.norm(b))
     info = SolveInfo(n_dof=n, n_free=len(free), iterations=0, relative_residual=0.0, converged=True,
-                     times=times, method=settings.method, n_orphan_dofs=int(orphan.sum()))
+                     times=times, method=settings.method, n_orphan_dofs=system.n_orphan)
     if bnorm == 0.0:
         return u.reshape(-1, 3), info
-
-    x0 = np.zeros(len(free))
     if settings.method == "direct":
         import scipy.sparse.linalg as spla
         t = time.perf_counter()
@@ -256,32 +217,13 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
         times["solve"] = time.perf_counter() - t
         iters = 1
     else:
-        Mop = None
-        if settings.method == "amg-cg":
-            t = time.perf_counter()
-            B = None
-            if settings.use_rigid_body_modes:
-                if nodes is None:
-                    raise ValueError("amg-cg with rigid-body modes needs the mesh nodes")
-                B = rigid_body_modes(nodes)[free]
-            blocked = node_blocked(free)
-            info.amg_node_blocks = blocked
-            ml = amg_hierarchy(A, B, settings, blocked)
-            times["amg_setup"] = time.perf_counter() - t
-            info.amg_levels = len(ml.levels)
-            info.amg_operator_complexity = float(ml.operator_complexity())
-            Mop = _vcycle(ml, settings.cycle)
-        else:  # jacobi-cg
-            d = A.diagonal()
-            Mop = sp.diags(1.0 / d)
         t = time.perf_counter()
-        x, iters = pcg(A, b, x0, settings.tol * bnorm, settings.maxiter, Mop)
-        # the recursive residual can drift from the true one; continue from x if needed
-        while iters < settings.maxiter and np.linalg.norm(b - A @ x) > settings.tol * bnorm:
-            x, more = pcg(A, b, x, settings.tol * bnorm, settings.maxiter - iters, Mop)
-            iters += max(more, 1)
+        M = build_preconditioner(system, settings, nodes, info)
+        if settings.method == "amg-cg":
+            times["amg_setup"] = time.perf_counter() - t
+        t = time.perf_counter()
+        x, iters = iterate(A, b, M, settings.tol * bnorm, settings.maxiter)
         times["solve"] = time.perf_counter() - t
-
     u[free] = x
     res = float(np.linalg.norm(b - A @ x) / bnorm)
     info.iterations = int(iters)
@@ -291,7 +233,7 @@ def _solve_elasticity(K, f, fixed_dofs, fixed_values, settings, nodes) -> tuple[
         info.converged = bool(np.isfinite(res) and res <= max(settings.tol, 1e-10))  # LU cannot iterate further
     times["total"] = time.perf_counter() - t0
     log.debug("solve %s: %d dofs (%d free), %d iterations, true relative residual %.2e, %.2f s",
-             settings.method, n, len(free), iters, res, times["total"])
+              settings.method, n, len(free), iters, res, times["total"])
     if not info.converged:
         raise ConvergenceError(
             f"{settings.method} did not converge: true relative residual {res:.3e} > tol {settings.tol:.1e} "

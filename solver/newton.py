@@ -18,9 +18,9 @@ import numpy as np
 import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict, Field
 
+from solver.amg import amg_hierarchy, node_blocked, preconditioner, rigid_body_modes
 from solver.hyperelastic import NeoHookean, follower_pressure
-from solver.linsolve import (ConvergenceError, SolverSettings, node_blocked, amg_hierarchy, pcg, preconditioner,
-                             rigid_body_modes, single_thread_blas)
+from solver.linsolve import ConvergenceError, SolverSettings, pcg, single_thread_blas
 
 log = logging.getLogger(__name__)
 
