@@ -22,6 +22,9 @@
   the driven organs, so this rarely happens).
 - The prostate never gets a boundary condition: organ-surface nodes that belong to a
   prostate tet are left free (it moves only through the tissue).
+
+The module runs past ~300 lines on purpose: the load kinds share the organ node sets and the
+surface sampling, and the parametric field's docstring is its specification.
 """
 from __future__ import annotations
 
@@ -127,60 +130,72 @@ def parametric_displacement(points: np.ndarray, labels: np.ndarray, grid: Grid, 
       point and 1 - a on the right (asymmetric filling).
     """
     pts = np.asarray(points, float)
+    xyz = grid.voxel_centers()
+    return _bladder_filling(pts, labels, grid, load, xyz) + _rectal_distension(pts, labels, grid, load, xyz)
+
+
+def _bladder_filling(pts: np.ndarray, labels: np.ndarray, grid: Grid, load, xyz: np.ndarray) -> np.ndarray:
+    """The bladder part of ``parametric_displacement`` (P, 3) mm: dilation about the base, decaying outside."""
     V = np.zeros_like(pts)
     bl = np.isin(labels, ORGANS["bladder"])
-    pr = labels == L.PROSTATE
-    xyz = grid.voxel_centers()
     db = float(load.bladder_change_mm)
     shift = np.asarray(getattr(load, "bladder_shift_mm", (0.0, 0.0, 0.0)), float)
-    if bl.any() and (db != 0.0 or load.bladder_base_descent_mm != 0.0 or shift.any()):
-        pb = xyz[bl]
-        a = np.array([pb[:, 0].mean(), pb[:, 1].mean(), pb[:, 2].min()])
-        H = max(float(pb[:, 2].max() - a[2]), 1e-6)
-        R = _tilt(getattr(load, "bladder_tilt_deg", (0.0, 0.0)))
-        d = (pts - a) @ R                            # coordinates in the frame of the growth axis R e_z
-        desc = float(load.bladder_base_descent_mm)
-        rate = (db + desc) / H                       # dilation rate (strain) of the bladder
-        asym = float(getattr(load, "bladder_lateral_asymmetry", 0.0))
-        lat = load.bladder_lateral_fraction * (1.0 + asym * np.sign(d[:, 0]))  # continuous: 0 at d_x = 0
-        V_b = np.stack([rate * lat * d[:, 0],
-                        rate * load.bladder_anterior_fraction * np.minimum(d[:, 1], 0.0),
-                        rate * d[:, 2] - desc], axis=1) @ R.T
-        V_b += shift
-        sp = np.asarray(grid.spacing, float)[::-1]
-        dist = _sample_scalar(ndimage.distance_transform_edt(~bl, sampling=sp), grid, pts)
-        V += V_b * np.exp(-0.5 * (dist / load.bladder_decay_mm) ** 2)[:, None]
+    if not (bl.any() and (db != 0.0 or load.bladder_base_descent_mm != 0.0 or shift.any())):
+        return V
+    pb = xyz[bl]
+    a = np.array([pb[:, 0].mean(), pb[:, 1].mean(), pb[:, 2].min()])
+    H = max(float(pb[:, 2].max() - a[2]), 1e-6)
+    R = _tilt(getattr(load, "bladder_tilt_deg", (0.0, 0.0)))
+    d = (pts - a) @ R                            # coordinates in the frame of the growth axis R e_z
+    desc = float(load.bladder_base_descent_mm)
+    rate = (db + desc) / H                       # dilation rate (strain) of the bladder
+    asym = float(getattr(load, "bladder_lateral_asymmetry", 0.0))
+    lat = load.bladder_lateral_fraction * (1.0 + asym * np.sign(d[:, 0]))  # continuous: 0 at d_x = 0
+    V_b = np.stack([rate * lat * d[:, 0],
+                    rate * load.bladder_anterior_fraction * np.minimum(d[:, 1], 0.0),
+                    rate * d[:, 2] - desc], axis=1) @ R.T
+    V_b += shift
+    sp = np.asarray(grid.spacing, float)[::-1]
+    dist = _sample_scalar(ndimage.distance_transform_edt(~bl, sampling=sp), grid, pts)
+    return V + V_b * np.exp(-0.5 * (dist / load.bladder_decay_mm) ** 2)[:, None]
+
+
+def _rectal_distension(pts: np.ndarray, labels: np.ndarray, grid: Grid, load, xyz: np.ndarray) -> np.ndarray:
+    """The rectum part of ``parametric_displacement`` (P, 3) mm: the tube widens anteriorly, tapered in z."""
+    V = np.zeros_like(pts)
     segs = list(getattr(load, "rectum_segments", None) or [])
     dr = float(load.rectum_distension_mm) if not segs else max(abs(s.distension_mm) for s in segs)
     cl = rectum_centreline(labels, grid) if dr != 0.0 else None
-    if cl is not None:
-        z, cx, cy, r = cl
-        order = np.argsort(z)  # np.interp needs increasing z; a grid with a flipped z axis gives them reversed
-        z, cx, cy, r = z[order], cx[order], cy[order], r[order]
-        pz = pts[:, 2]
-        c = np.stack([np.interp(pz, z, cx), np.interp(pz, z, cy)], axis=1)
-        rr = np.maximum(np.interp(pz, z, r), 1e-6)
-        narrow = rr / r.max()          # the same hoop strain along the tube (the anal canal is narrower)
-        q = pts[:, :2] - c
-        rho = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
-        inside = rho <= rr
-        radial = np.where(inside[:, None], q / rr[:, None], q / rho[:, None] * (rr / rho)[:, None])
-        trans = np.where(inside, 1.0, (rr / rho) ** 2)
-        if pr.any():
-            zp = xyz[..., 2][pr]
-            z_lo, z_hi = zp.min(), zp.max()
-        else:
-            z_lo, z_hi = z.min() + load.rectum_taper_mm, z.max() - load.rectum_taper_mm
-        L_t = max(load.rectum_taper_mm, 1e-6)
-        if segs:
-            zc = 0.5 * (z_lo + z_hi)
-            profile = sum(s.distension_mm * _window(pz, zc + s.center_mm - 0.5 * s.length_mm,
-                                                    zc + s.center_mm + 0.5 * s.length_mm, L_t) for s in segs)
-        else:
-            profile = float(load.rectum_distension_mm) * _window(pz, z_lo, z_hi, L_t)
-        amp = profile * narrow
-        V[:, 0] += 0.5 * amp * radial[:, 0]
-        V[:, 1] += 0.5 * amp * (radial[:, 1] - trans)
+    if cl is None:
+        return V
+    z, cx, cy, r = cl
+    order = np.argsort(z)  # np.interp needs increasing z; a grid with a flipped z axis gives them reversed
+    z, cx, cy, r = z[order], cx[order], cy[order], r[order]
+    pz = pts[:, 2]
+    c = np.stack([np.interp(pz, z, cx), np.interp(pz, z, cy)], axis=1)
+    rr = np.maximum(np.interp(pz, z, r), 1e-6)
+    narrow = rr / r.max()          # the same hoop strain along the tube (the anal canal is narrower)
+    q = pts[:, :2] - c
+    rho = np.maximum(np.linalg.norm(q, axis=1), 1e-9)
+    inside = rho <= rr
+    radial = np.where(inside[:, None], q / rr[:, None], q / rho[:, None] * (rr / rho)[:, None])
+    trans = np.where(inside, 1.0, (rr / rho) ** 2)
+    pr = labels == L.PROSTATE
+    if pr.any():
+        zp = xyz[..., 2][pr]
+        z_lo, z_hi = zp.min(), zp.max()
+    else:
+        z_lo, z_hi = z.min() + load.rectum_taper_mm, z.max() - load.rectum_taper_mm
+    L_t = max(load.rectum_taper_mm, 1e-6)
+    if segs:
+        zc = 0.5 * (z_lo + z_hi)
+        profile = sum(s.distension_mm * _window(pz, zc + s.center_mm - 0.5 * s.length_mm,
+                                                zc + s.center_mm + 0.5 * s.length_mm, L_t) for s in segs)
+    else:
+        profile = float(load.rectum_distension_mm) * _window(pz, z_lo, z_hi, L_t)
+    amp = profile * narrow
+    V[:, 0] += 0.5 * amp * radial[:, 0]
+    V[:, 1] += 0.5 * amp * (radial[:, 1] - trans)
     return V
 
 
@@ -245,53 +260,69 @@ def surface_displacements(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load
         outer, inner = _organ_nodes(mesh, organ)
         outer, inner = _without_prostate(mesh, outer), _without_prostate(mesh, inner)
         if target_surfaces is not None:
-            matched, offsets = [], []  # this organ's own, so its figures never mix in the other organ's
-            for ids, key in ((outer, f"{organ}_outer"), (inner, f"{organ}_lumen")):
-                pts = target_surfaces.get(key)
-                if ids.size == 0 or pts is None or len(pts) == 0:
-                    continue
-                _, j = cKDTree(pts).query(mesh.nodes[ids])
-                matched.append(ids)
-                offsets.append(pts[j] - mesh.nodes[ids])
-            nodes_all += matched
-            vals_all += offsets
+            matched, offsets = _match_target_surfaces(mesh, organ, outer, inner, target_surfaces)
             info[organ] = _match_info("target surfaces", matched, offsets)
         elif target_labels is None:
-            ids = np.union1d(outer, inner)
-            if organ == "bladder" and load.bladder_neck_free_mm > 0 and (labels == L.PROSTATE).any():
-                # the bladder neck sits on the prostate base and follows it: left free
-                sp = np.asarray(grid.spacing, float)[::-1]
-                dp = ndimage.distance_transform_edt(labels != L.PROSTATE, sampling=sp)
-                ids = ids[_sample_scalar(dp, grid, mesh.nodes[ids]) > load.bladder_neck_free_mm]
-            nodes_all.append(ids)
-            vals_all.append(parametric_displacement(mesh.nodes[ids], labels, grid, load))
+            ids = _parametric_nodes(mesh, organ, labels, grid, load, np.union1d(outer, inner))
+            matched, offsets = [ids], [parametric_displacement(mesh.nodes[ids], labels, grid, load)]
             info[organ] = {"mode": "parametric", "bladder_change_mm": float(load.bladder_change_mm),
                            "rectum_distension_mm": float(load.rectum_distension_mm), "n_nodes": int(ids.size)}
         else:
-            matched, offsets = [], []
-            if organ == "bladder":
-                outer, inner = (free_neck(mesh, labels, grid, ids, getattr(load, "bladder_neck_free_mm", 0.0))
-                                for ids in (outer, inner))
-            for ids, src, dst in ((outer, np.isin(labels, (wall, lumen)), np.isin(target_labels, (wall, lumen))),
-                                  (inner, labels == lumen, target_labels == lumen)):
-                if ids.size == 0:
-                    continue
-                if not dst.any():
-                    raise ValueError(f"target label map has no {organ} surface to match")
-                x = mesh.nodes[ids]
-                matched.append(ids)
-                offsets.append(closest_surface_point(x, dst, grid) - closest_surface_point(x, src, grid))
-            sm = getattr(load, "smooth_mm", 0.0)
-            if sm > 0 and matched:
-                offsets = smooth_offsets(mesh.nodes, matched, offsets, sm)
-            nodes_all += matched
-            vals_all += offsets
+            matched, offsets = _match_target_labels(mesh, organ, (wall, lumen), outer, inner, labels, grid, load,
+                                                    target_labels)
             info[organ] = _match_info("target", matched, offsets)
+        nodes_all += matched
+        vals_all += offsets
     nodes = np.concatenate(nodes_all) if nodes_all else np.zeros(0, np.int64)
     vals = np.concatenate(vals_all) if vals_all else np.zeros((0, 3))
     # a node shared by both organs keeps its first value
     nodes, first = np.unique(nodes, return_index=True)
     return nodes, vals[first], info
+
+
+def _match_target_surfaces(mesh: PelvisMesh, organ: str, outer, inner, target_surfaces) -> tuple[list, list]:
+    """Each outer / lumen-side node of ``organ`` to its closest point of the target surface; (node ids, offsets mm)."""
+    matched, offsets = [], []  # this organ's own, so its figures never mix in the other organ's
+    for ids, key in ((outer, f"{organ}_outer"), (inner, f"{organ}_lumen")):
+        pts = target_surfaces.get(key)
+        if ids.size == 0 or pts is None or len(pts) == 0:
+            continue
+        _, j = cKDTree(pts).query(mesh.nodes[ids])
+        matched.append(ids)
+        offsets.append(pts[j] - mesh.nodes[ids])
+    return matched, offsets
+
+
+def _parametric_nodes(mesh: PelvisMesh, organ: str, labels, grid: Grid, load, ids: np.ndarray) -> np.ndarray:
+    """The organ's driven nodes: the bladder neck on the prostate base is left free (it follows the prostate)."""
+    if organ == "bladder" and load.bladder_neck_free_mm > 0 and (labels == L.PROSTATE).any():
+        sp = np.asarray(grid.spacing, float)[::-1]
+        dp = ndimage.distance_transform_edt(labels != L.PROSTATE, sampling=sp)
+        ids = ids[_sample_scalar(dp, grid, mesh.nodes[ids]) > load.bladder_neck_free_mm]
+    return ids
+
+
+def _match_target_labels(mesh: PelvisMesh, organ: str, organ_labels, outer, inner, labels, grid: Grid, load,
+                         target_labels) -> tuple[list, list]:
+    """Offsets P_target(x) - P_source(x) of the closest voxel-face surface points; (node ids, offsets mm)."""
+    wall, lumen = organ_labels
+    matched, offsets = [], []
+    if organ == "bladder":
+        outer, inner = (free_neck(mesh, labels, grid, ids, getattr(load, "bladder_neck_free_mm", 0.0))
+                        for ids in (outer, inner))
+    for ids, src, dst in ((outer, np.isin(labels, (wall, lumen)), np.isin(target_labels, (wall, lumen))),
+                          (inner, labels == lumen, target_labels == lumen)):
+        if ids.size == 0:
+            continue
+        if not dst.any():
+            raise ValueError(f"target label map has no {organ} surface to match")
+        x = mesh.nodes[ids]
+        matched.append(ids)
+        offsets.append(closest_surface_point(x, dst, grid) - closest_surface_point(x, src, grid))
+    sm = getattr(load, "smooth_mm", 0.0)
+    if sm > 0 and matched:
+        offsets = smooth_offsets(mesh.nodes, matched, offsets, sm)
+    return matched, offsets
 
 
 def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
