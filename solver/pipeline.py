@@ -113,6 +113,16 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     bar.close()
     dice = mesh_label_dice(sol.mesh, anat.labels, grid, tet_index=tf.tet_index_ref)  # no third location
 
+    stats = _stats(scene, sol, anat, sel, dice, model_stats, self_score, box)
+    stats["truth_field_timings"] = tf.timings
+    timings["total"] = time.perf_counter() - t_all
+    stats["timings"] = timings
+    case = _bundle(scene, anat, sol, (ref_img, def_img, def_lab), (fwd32, inv32, valid), stats, model_stats["model"])
+    return SimulatedCase(case=case, solution=sol, anatomy=anat)
+
+
+def _stats(scene, sol, anat, sel, dice, model_stats: dict, self_score: dict, box: dict) -> dict:
+    """The case's stats: mesh and strain statistics, the model switch, self-score and truth uncertainty."""
     stats = case_stats(sol, anat, dice, sel.report, scene.materials)
     stats.update(model_stats)
     if model_stats["model"] != "linear":  # the strain warning is about the linear model, which was replaced
@@ -122,22 +132,25 @@ def simulate(scene, progress: bool = True) -> SimulatedCase:
     stats["truth_uncertainty_mm"], stats["truth_uncertainty_parts_mm"] = truth_uncertainty(
         self_score, sel.report, box, self_score)
     stats["discretization_estimate_kind"] = estimate_kind(sel.report)
-    stats["truth_field_timings"] = tf.timings
-    timings["total"] = time.perf_counter() - t_all
-    stats["timings"] = timings
+    return stats
+
+
+def _bundle(scene, anat: AnatomyVolume, sol: Solution, images: tuple, fields: tuple, stats: dict, model: str) -> CaseBundle:
+    """The case bundle: images, labels and truth (forward, inverse, valid) on the grid, the mesh solution, materials."""
+    ref_img, def_img, def_lab = images
+    forward, inverse, valid = fields
     used = set(int(v) for v in np.unique(sol.mesh.material))
     mat_table = {str(k): {"name": m.name, "E_kPa": m.E_kPa, "nu": m.nu}
                  for k, m in scene.materials.items() if k in used}
-    case = CaseBundle(
-        case_id=scene.case_id, suite=scene.suite, grid=grid, labels_table=dict(anat.labels_table),
+    return CaseBundle(
+        case_id=scene.case_id, suite=scene.suite, grid=anat.grid, labels_table=dict(anat.labels_table),
         reference_image=ref_img, reference_labels=anat.labels.astype(np.uint8),
         deformed_image=def_img, deformed_labels=def_lab,
-        forward=fwd32, inverse=inv32, valid=valid, scene=scene.resolved(), stats=stats,
+        forward=forward, inverse=inverse, valid=valid, scene=scene.resolved(), stats=stats,
         solver_version=__version__, mesh_nodes=sol.mesh.nodes, mesh_tets=sol.mesh.tets,
         mesh_material=sol.mesh.material, mesh_displacement=sol.u,
         mesh_constrained=sol.bc.fixed_nodes, mesh_loaded=sol.bc.loaded_nodes, material_table=mat_table,
-        mesh_model=model_stats["model"])
-    return SimulatedCase(case=case, solution=sol, anatomy=anat)
+        mesh_model=model)
 
 
 def bundle_path(out_dir: str | Path, scene) -> Path:
