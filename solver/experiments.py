@@ -53,6 +53,21 @@ def _posed(pts: np.ndarray, pose: dict) -> np.ndarray:
     return (pts - piv) @ R.T + piv + t
 
 
+def _mechanics(sol) -> dict:
+    """Folds and strain of a linear solution: min det F, folded tets, volume p99 principal strain, a warning."""
+    from solver.casestats import element_strain, volume_percentile
+    from solver.meshcheck import min_jacobian
+
+    detj = min_jacobian(sol.mesh.nodes, sol.mesh.tets, sol.u)
+    roi = sol.mesh.tets if sol.mesh.in_roi is None else sol.mesh.tets[sol.mesh.in_roi]  # image ROI, not box padding
+    strain = element_strain(sol.mesh.nodes, roi, sol.u)
+    folded = int((detj <= 0).sum())
+    return {"min_det_jacobian": float(detj.min()), "n_folded": folded,
+            "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, roi, 0.99), "folded": bool(folded),
+            "warnings": ([f"linear model folds {folded} tets (min det F {float(detj.min()):.3f}); the "
+                          "large-deformation model is needed for this load"] if folded else [])}
+
+
 def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None = None) -> dict:
     """Paper 3.1 without the inverse crime: the day-2 anatomy is the same patient redrawn by the anatomy
     generator at another bladder and rectum filling (``MatchLoad.day2``), its prostate moved by a rigid
@@ -65,8 +80,6 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     """
     from solver.anatomy import build_day2
     from solver.anatomy.report import prostate_contrast
-    from solver.casestats import element_strain, volume_percentile
-    from solver.fem import min_jacobian
     from solver.levels import solve_level
     from solver.matching import day2_load
 
@@ -88,9 +101,6 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     before, after = tree.query(pts)[0], tree.query(moved)[0]
     b, a = _dist_stats(before), _dist_stats(after)
     reduction = 1.0 - a["mean_mm"] / b["mean_mm"] if b["mean_mm"] > 0 else 0.0
-    detj = min_jacobian(sol.mesh.nodes, sol.mesh.tets, sol.u)
-    roi = sol.mesh.tets if sol.mesh.in_roi is None else sol.mesh.tets[sol.mesh.in_roi]  # image ROI, not box padding
-    strain = element_strain(sol.mesh.nodes, roi, sol.u)
     res = {
         "name": "paper 3.1 verification (generator day 2, no inverse crime)",
         "quick": quick, "voxel_mm": float(grid.spacing[0]), "h_mm": fine * float(grid.spacing[0]),
@@ -103,12 +113,8 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
         "required": {"before_mm": REQUIRED_BEFORE_MM, "reduction": REQUIRED_REDUCTION},
         "paper_cm": {"before": {"mean": PAPER_BEFORE_CM[0], "std": PAPER_BEFORE_CM[1]},
                      "after": {"mean": PAPER_AFTER_CM[0], "std": PAPER_AFTER_CM[1]}},
-        "min_det_jacobian": float(detj.min()), "n_folded": int((detj <= 0).sum()),
-        "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, roi, 0.99),
+        **_mechanics(sol),
         "matching": sol.bc.info, "anatomy_contrast": prostate_contrast(anat.labels, anat.image),
-        "folded": bool((detj <= 0).any()),
-        "warnings": ([f"linear model folds {int((detj <= 0).sum())} tets (min det F {float(detj.min()):.3f}); the "
-                      "large-deformation model is needed for this load"] if (detj <= 0).any() else []),
         "passed": bool(b["mean_mm"] >= REQUIRED_BEFORE_MM and reduction >= REQUIRED_REDUCTION),
         "time_s": time.perf_counter() - t0,
     }
