@@ -55,17 +55,8 @@ def _install_error_handlers(app: FastAPI) -> None:
                             status_code=422)
 
 
-def create_app(settings: Settings | None = None, session_factory: sessionmaker[Session] | None = None) -> FastAPI:
-    """The API. The schema must already exist (``alembic upgrade head``; ``physreg serve`` runs it).
-
-    With no broker configured and ``settings.embedded_worker`` on, the lifespan starts the embedded
-    scoring thread, which first requeues anything left behind by an earlier process.
-    """
-    settings = settings or Settings()
-    owned_engine = None
-    if session_factory is None:
-        owned_engine = make_engine(settings.database_url)
-        session_factory = make_session_factory(owned_engine)
+def _lifespan(settings: Settings, session_factory: sessionmaker[Session], owned_engine):
+    """The app's lifespan: clean upload temp files, run the embedded worker if configured, dispose an owned engine."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -90,6 +81,46 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
             if owned_engine is not None:
                 owned_engine.dispose()
 
+    return lifespan
+
+
+def _add_middleware(app: FastAPI, settings: Settings) -> None:
+    """The middleware stack; the last added is the outermost."""
+    from .observability import RequestIdMiddleware
+
+    # Added first, so it sits inside any middleware added below (CORS headers still apply to it).
+    app.add_middleware(leaderboard.FastPath, path=API_PREFIX + leaderboard.router.prefix)
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
+                           allow_headers=["Authorization", "Content-Type"])
+    app.add_middleware(RequestIdMiddleware)  # every log line of a request carries its id
+    app.add_middleware(RequestLimits)  # last added = outermost: before CORS, the fast path and every route
+
+
+def _include_routers(app: FastAPI) -> None:
+    app.include_router(health.router)
+    app.include_router(pages.router)
+    app.include_router(case_pages.router)
+    for r in (suites.router, cases.router, methods.router, submissions.router, leaderboard.router, admin.router):
+        app.include_router(r, prefix=API_PREFIX)
+
+
+def create_app(settings: Settings | None = None, session_factory: sessionmaker[Session] | None = None) -> FastAPI:
+    """The API. The schema must already exist (``alembic upgrade head``; ``physreg serve`` runs it).
+
+    With no broker configured and ``settings.embedded_worker`` on, the lifespan starts the embedded
+    scoring thread, which first requeues anything left behind by an earlier process.
+    """
+    settings = settings or Settings()
+    owned_engine = None
+    if session_factory is None:
+        owned_engine = make_engine(settings.database_url)
+        session_factory = make_session_factory(owned_engine)
+
+    lifespan = _lifespan(settings, session_factory, owned_engine)
+
     # Swagger UI and ReDoc from files the package ships: /docs works without internet access.
     app = FastAPIOffline(title="PhysReg Bench", version="0.1.0", lifespan=lifespan,
                   description="Physically based validation of deformable image registration: download cases, "
@@ -101,22 +132,10 @@ def create_app(settings: Settings | None = None, session_factory: sessionmaker[S
     from .leaderboard import BoardCache
 
     app.state.board_cache = BoardCache(settings.leaderboard_cache_s)
-    from .observability import RequestIdMiddleware, metrics_registry
+    from .observability import metrics_registry
 
     app.state.metrics = metrics_registry(session_factory)
     _install_error_handlers(app)
-    # Added first, so it sits inside any middleware added below (CORS headers still apply to it).
-    app.add_middleware(leaderboard.FastPath, path=API_PREFIX + leaderboard.router.prefix)
-    if settings.cors_origins:
-        from fastapi.middleware.cors import CORSMiddleware
-
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST"],
-                           allow_headers=["Authorization", "Content-Type"])
-    app.add_middleware(RequestIdMiddleware)  # every log line of a request carries its id
-    app.add_middleware(RequestLimits)  # last added = outermost: before CORS, the fast path and every route
-    app.include_router(health.router)
-    app.include_router(pages.router)
-    app.include_router(case_pages.router)
-    for r in (suites.router, cases.router, methods.router, submissions.router, leaderboard.router, admin.router):
-        app.include_router(r, prefix=API_PREFIX)
+    _add_middleware(app, settings)
+    _include_routers(app)
     return app
