@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .scaling_report import PIPELINE, plot, print_row, summary
+
 log = logging.getLogger(__name__)
 
 BOX_MM = (200.0, 160.0, 120.0)
@@ -46,6 +48,7 @@ class Stages:
 
     @contextmanager
     def stage(self, name: str):
+        """Time the block as stage ``name``."""
         w0 = time.time()
         t = time.perf_counter()
         yield
@@ -100,19 +103,30 @@ def box_problem(target_dof: float):
 
 def run_level(target_dof: float, opts: dict) -> dict:
     """One DOF level, every stage, in the calling process."""
-    import scipy.sparse as sp
-
-    from solver import fem
-    from solver.grid import Grid
-    from solver.truth import truth_fields
-
     st = Stages()
     out: dict = {"target_dof": target_dof, "loadavg_start": list(os.getloadavg())}
     with st.stage("mesh"):
         nodes, tets, lam, mu, fixed, vals, inc = box_problem(target_dof)
+    out.update(dof=3 * len(nodes), n_tets=int(len(tets)), n_fixed=int(len(fixed)))
+    log.info("level %.0e: %d DOF, %d tets", target_dof, out["dof"], len(tets))
+    K = _assembly_stages(st, out, nodes, tets, lam, mu, opts)
+    u = _solve_stages(st, out, K, fixed, vals, nodes, opts)
+    del K
+    _field_stages(st, out, nodes, tets, u)
+    out["times"] = st.times
+    out["windows"] = st.windows
+    out["loadavg_end"] = list(os.getloadavg())  # the machine is shared: read wall times with this
+    out["cpu_s"] = time.process_time()
+    out["pipeline_stages"] = PIPELINE
+    out["pipeline_s"] = float(sum(st.times[k] for k in PIPELINE))
+    return out
+
+
+def _assembly_stages(st: Stages, out: dict, nodes, tets, lam, mu, opts: dict):
+    """Our assembly, scikit-fem's on the same mesh (their max difference), and best-of-3 on small levels."""
+    from solver import fem
+
     ndof = 3 * len(nodes)
-    out.update(dof=ndof, n_tets=int(len(tets)), n_fixed=int(len(fixed)))
-    log.info("level %.0e: %d DOF, %d tets", target_dof, ndof, len(tets))
     with st.stage("assembly"):
         K = fem.assemble_elasticity(nodes, tets, lam, mu)
     out["nnz"] = int(K.nnz)
@@ -133,6 +147,14 @@ def run_level(target_dof: float, opts: dict) -> dict:
                 runs.append(time.perf_counter() - t)
             best[name] = min(runs)
         out["assembly_best_of_3"] = best
+    return K
+
+
+def _solve_stages(st: Stages, out: dict, K, fixed, vals, nodes, opts: dict) -> np.ndarray:
+    """AMG-CG, and on smaller levels Jacobi-CG and spsolve on the same system; the AMG-CG solution (N, 3) mm."""
+    from solver import fem
+
+    ndof = K.shape[0]
     f = np.zeros(ndof)
     settings = fem.SolverSettings(tol=opts["tol"], maxiter=opts["maxiter"])
     with st.stage("amg_cg"):
@@ -157,11 +179,18 @@ def run_level(target_dof: float, opts: dict) -> dict:
         with st.stage("direct"):
             ud, idr = fem.solve_elasticity(K, f, fixed, vals, ds, nodes=nodes)
         out["direct"] = {"relative_residual": idr.relative_residual, "max_diff_mm": float(np.abs(ud - u).max())}
-    del K
+    return u
+
+
+def _field_stages(st: Stages, out: dict, nodes, tets, u) -> None:
+    """Truth fields on the 2.5M-voxel grid and the warp of a CT-like image (scipy and SimpleITK)."""
+    from solver import fem
+    from solver.grid import Grid
+    from solver.truth import truth_fields
+
     jac = fem.min_jacobian(nodes, tets, u)
     out["min_jacobian"] = float(jac.min())
     out["max_displacement_mm"] = float(np.linalg.norm(u, axis=1).max())
-
     grid = Grid(size=GRID_SIZE, spacing=tuple(L / s for L, s in zip(BOX_MM, GRID_SIZE)),
                 origin=tuple(0.5 * L / s for L, s in zip(BOX_MM, GRID_SIZE)))
     out["n_voxels"] = grid.n_voxels
@@ -178,16 +207,7 @@ def run_level(target_dof: float, opts: dict) -> dict:
     idx = grid.physical_to_index(grid.voxel_centers() + tf.inverse)
     inside = np.all((idx >= 0) & (idx <= np.array(grid.size) - 1), axis=-1)
     out["warp_sitk_vs_scipy_max_abs"] = float(np.abs(warped[inside] - warped_sitk[inside]).max())
-    out["times"] = st.times
-    out["windows"] = st.windows
-    out["loadavg_end"] = list(os.getloadavg())  # the machine is shared: read wall times with this
-    out["cpu_s"] = time.process_time()
-    out["pipeline_stages"] = PIPELINE
-    out["pipeline_s"] = float(sum(st.times[k] for k in PIPELINE))
-    return out
 
-
-PIPELINE = ["mesh", "assembly", "amg_cg", "truth_fields", "warp_sitk"]
 
 
 def _ct_like(grid, seed: int) -> np.ndarray:
@@ -259,84 +279,12 @@ def run(levels, opts) -> list[dict]:
             row["pipeline_peak_rss_gb"] = max(row["peak_rss_gb"].get(k, 0.0) for k in PIPELINE)
             row["max_rss_gb"] = float(max(s[1] for s in samples) / 1e9)
         rows.append(row)
-        _print_row(row)
+        print_row(row)
     return rows
 
 
-def _print_row(r: dict) -> None:
-    if "error" in r:
-        print(f"{r['target_dof']:.0e}: ERROR {r['error']}")
-        return
-    t = r["times"]
-    parts = [f"{r['dof']:>8d} DOF", f"asm {t['assembly']:.2f}s"]
-    if "assembly_skfem" in t:
-        parts.append(f"skfem {t['assembly_skfem']:.2f}s (x{t['assembly_skfem'] / t['assembly']:.1f})")
-    parts.append(f"AMG setup {t['amg_setup']:.2f}s solve {t['amg_solve']:.2f}s it {r['amg']['iterations']}")
-    if "jacobi" in r:
-        parts.append(f"Jacobi {t.get('jacobi_cg', float('nan')):.2f}s it {r['jacobi']['iterations']}")
-    if "direct" in t:
-        parts.append(f"spsolve {t['direct']:.2f}s (x{t['direct'] / t['amg_cg']:.1f} vs AMG-CG)")
-    parts.append(f"truth {t['truth_fields']:.2f}s warp {t['warp_sitk']:.2f}s")
-    parts.append(f"pipeline {r['pipeline_s']:.1f}s peak {r['pipeline_peak_rss_gb']:.2f} GB")
-    print(" | ".join(parts), flush=True)
-
-
-def plot(rows: list[dict], path: str) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = [r for r in rows if "error" not in r]
-    dof = np.array([r["dof"] for r in rows])
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for key, lbl in (("assembly", "assembly (ours)"), ("assembly_skfem", "assembly (scikit-fem)"),
-                     ("amg_setup", "AMG setup"), ("amg_solve", "AMG-CG solve"), ("jacobi_cg", "Jacobi-CG"),
-                     ("direct", "spsolve"), ("truth_fields", "truth fields"), ("warp_sitk", "warp (SimpleITK)")):
-        pts = [(r["dof"], r["times"][key]) for r in rows if key in r["times"]]
-        if pts:
-            x, y = zip(*pts)
-            a1.loglog(x, y, "o-", label=lbl)
-    a1.loglog(dof, [r["pipeline_s"] for r in rows], "k-", lw=2, label="pipeline")
-    a1.set_xlabel("DOF")
-    a1.set_ylabel("wall time (s)")
-    a1.grid(True, which="both", alpha=0.3)
-    a1.legend(fontsize=7, loc="upper left", ncol=2, framealpha=0.8)
-    a2.semilogx(dof, [r["pipeline_peak_rss_gb"] for r in rows], "o-", label="peak RSS (GB)")
-    a2.set_xlabel("DOF")
-    a2.set_ylabel("peak RSS (GB)")
-    ax = a2.twinx()
-    ax.semilogx(dof, [r["amg"]["iterations"] for r in rows], "s--", color="C3", label="AMG-CG iterations")
-    ax.set_ylabel("AMG-CG iterations")
-    a2.grid(True, which="both", alpha=0.3)
-    fig.suptitle("P1 elasticity on a two-material box, 2 cores")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def summary(rows: list[dict]) -> dict:
-    ok = [r for r in rows if "error" not in r]
-    s: dict = {}
-    if ok:
-        s["iterations_growth"] = ok[-1]["amg"]["iterations"] / max(ok[0]["amg"]["iterations"], 1)
-        s["iterations"] = {str(r["dof"]): r["amg"]["iterations"] for r in ok}
-        s["assembly_speedup_vs_skfem"] = {str(r["dof"]): r["times"]["assembly_skfem"] / r["times"]["assembly"]
-                                          for r in ok if "assembly_skfem" in r["times"]}
-        s["assembly_speedup_vs_skfem_best_of_3"] = {
-            str(r["dof"]): r["assembly_best_of_3"]["assembly_skfem"] / r["assembly_best_of_3"]["assembly"]
-            for r in ok if "assembly_skfem" in r.get("assembly_best_of_3", {})}
-        s["amg_cg_speedup_vs_direct"] = {str(r["dof"]): r["times"]["direct"] / r["times"]["amg_cg"]
-                                         for r in ok if "direct" in r["times"]}
-        s["amg_cg_speedup_vs_jacobi"] = {str(r["dof"]): r["times"]["jacobi_cg"] / r["times"]["amg_cg"]
-                                         for r in ok if "jacobi_cg" in r["times"]}
-        big = ok[-1]
-        s["largest"] = {"dof": big["dof"], "pipeline_s": big["pipeline_s"],
-                        "pipeline_peak_rss_gb": big["pipeline_peak_rss_gb"],
-                        "truth_fields_s": big["times"]["truth_fields"], "n_voxels": big["n_voxels"]}
-    return s
-
-
 def main(argv=None) -> dict:
+    """Run the levels, write the JSON report and its chart, print the summary; the report."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-dof", type=float, default=1e6)
     ap.add_argument("--levels", type=float, nargs="*", default=None, help="explicit DOF targets")

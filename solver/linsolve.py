@@ -25,7 +25,7 @@ def single_thread_blas():
 
     The solver's BLAS work is level-1 (dots, norms in CG and pyamg) on vectors of 1e4-1e6
     entries, where OpenBLAS threads gain little and, on a loaded 2-core machine, made the
-    AMG setup and solve slower (benchmarks/solver_scaling.py measures it).
+    AMG setup and solve slower in a trial at 100k DOF.
     """
     try:
         from threadpoolctl import threadpool_limits
