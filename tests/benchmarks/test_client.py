@@ -12,7 +12,7 @@ import pytest
 
 from tests.service.browser import live_server
 from solver.bundle import BundleReader, write_bundle
-from tests.solver.test_bundle_scoring import affine_case
+from tests.factories import smooth_affine_case
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -20,19 +20,6 @@ REPO = Path(__file__).resolve().parents[2]
 def _cli(env, *args, check=True):
     return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=300, check=check)
-
-
-def smooth_affine_case(case_id):
-    """The analytic affine case with a smooth reference image and its deformed image warped through
-    the exact inverse, so that a registration has something to find."""
-    from scipy import ndimage
-
-    from solver.imaging import warp_image
-    case = affine_case(case_id)
-    img = ndimage.gaussian_filter(np.random.default_rng(1).normal(size=case.grid.shape), 2.0) * 400.0
-    case.reference_image = img.astype(np.float32)
-    case.deformed_image = warp_image(img, case.inverse, case.grid)
-    return case
 
 
 @pytest.fixture(scope="module")

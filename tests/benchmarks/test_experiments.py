@@ -5,7 +5,7 @@ from benchmarks.experiments.common import failure, trial
 from benchmarks.experiments.speed_accuracy import pareto
 from benchmarks.experiments.table1 import PAPER, findings
 from solver.bundle import write_bundle
-from tests.benchmarks.test_client import smooth_affine_case
+from tests.factories import smooth_affine_case
 
 
 @pytest.fixture(scope="module")

@@ -7,10 +7,10 @@ import pytest
 from sqlalchemy import func, select
 
 from service.models import Method, Submission
-from service.scoring import TruthCache, process_submission
+from tests.factories import score_all
 from solver.fields import norm
 
-from .conftest import register, truth_inverse, uploads_on_disk, write_case
+from tests.factories import register, truth_inverse, uploads_on_disk, write_case
 
 
 @pytest.fixture
@@ -23,14 +23,6 @@ def case(api, data_dir):
 def _n_submissions(api):
     with api.factory() as s:
         return s.scalar(select(func.count(Submission.id)))
-
-
-def _score_all(api):
-    with api.factory() as s:
-        ids = list(s.scalars(select(Submission.id).where(Submission.status == "queued")))
-    for sid in ids:
-        process_submission(sid, api.factory, api.settings, cache=TruthCache(2))
-    return ids
 
 
 def test_discovery_endpoints(api, case):
@@ -93,7 +85,7 @@ def test_upload_then_score(api, case):
     body = r.json()
     assert body["status"] == "queued" and body["status_url"] == f"/api/v1/submissions/{body['id']}"
     assert api.client.get(body["status_url"]).json()["status"] == "queued"
-    _score_all(api)
+    score_all(api)
     s = api.client.get(body["status_url"]).json()
     assert s["status"] == "scored" and s["runtime_s"] == 2.5 and s["method"] == "exact" and not s["scores_hidden"]
     recorded = api.client.get("/api/v1/cases/affine-1").json()["truth_self_score"]
@@ -212,7 +204,7 @@ def test_declared_frame_units_and_convention_reach_the_scorer(api, case):
            api.upload("affine-1", mm_to_voxel(w, b.grid).astype(np.float32), method="vox", units="voxel").json()["id"],
            api.upload("affine-1", b.forward, method="fwd", convention="Forward").json()["id"],
            api.upload("affine-1", ras_to_lps(w).astype(np.float32), method="undeclared").json()["id"]]
-    _score_all(api)
+    score_all(api)
     eps = [api.client.get(f"/api/v1/submissions/{i}").json()["scores"]["domain"]["eps_abs"]["mean"] for i in ids]
     assert max(eps[:3]) < 1e-3  # each declared reading converted back to the exact map
     assert eps[3] > 100 * max(eps[:3])  # the same RAS field declared as LPS is scored as it reads
@@ -225,7 +217,7 @@ def test_hidden_case_metadata_shows_no_truth_statistics(db, data_dir, settings):
 
     from service.app import create_app
 
-    from .conftest import register, write_case
+    from tests.factories import register, write_case
 
     register(db, write_case(data_dir, "hidden-1", suite="secret", visibility="hidden"))
     register(db, write_case(data_dir, "open-1", suite="open", visibility="public"))

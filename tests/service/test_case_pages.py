@@ -7,8 +7,8 @@ from html import escape
 import numpy as np
 from matplotlib.image import imread
 
-from .conftest import register, truth_inverse, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, write_case
+from tests.factories import score_all
 
 
 def test_public_case_page_shows_slices_and_truth_statistics(api, data_dir):
@@ -43,7 +43,7 @@ def test_submission_page_shows_the_api_scores_and_warnings(api, data_dir):
     pub = write_case(data_dir, "pub-2", "pub", t=[3.0, -2.0, 4.0])
     register(api.factory, pub)
     sid = api.upload("pub-2", -truth_inverse(pub), method="flipped").json()["id"]
-    _score_all(api)
+    score_all(api)
     body = api.client.get(f"/api/v1/submissions/{sid}").json()
     page = api.client.get(f"/submissions/{sid}").text
     assert body["status"] == "scored"

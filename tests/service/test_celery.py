@@ -18,15 +18,9 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-# Until the service milestone (models, crud, fixtures) is merged, there is nothing to test against.
-pytest.importorskip("service.models")
-_c = pytest.importorskip("tests.service.conftest")
-
-from service import crud  # noqa: E402
-from service.models import Score, Submission  # noqa: E402
-
-add_submission, make_settings, register = _c.add_submission, _c.make_settings, _c.register
-truth_inverse, wait_for, write_case = _c.truth_inverse, _c.wait_for, _c.write_case
+from service import crud
+from service.models import Score, Submission
+from tests.factories import add_submission, make_settings, pg_admin_url, pg_exec, register, truth_inverse, wait_for, write_case
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 REPO = Path(__file__).resolve().parents[2]
@@ -169,15 +163,15 @@ def test_database_outage_is_retried_then_scored(backend, fresh_db, data_dir, red
     url, factory = fresh_db
     case = write_case(data_dir)
     register(factory, case)
-    admin, db = _c._pg_admin_url(), url.rsplit("/", 1)[1]
+    admin, db = pg_admin_url(), url.rsplit("/", 1)[1]
     log_path = tmp_path / "worker.log"
     with celery_worker(redis_env, data_dir, url, log_path):
         wait_for(lambda: b" ready." in log_path.read_bytes(), timeout=30)
         # Added after the worker's start-up sweep, so that the only message is the one sent while the
         # database is down (a start-up publish could be claimed before the outage begins).
         sid = add_submission(factory, _settings(data_dir, url, redis_env), "affine-1", truth_inverse(case))
-        _c._pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
-        _c._pg_exec(admin, f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{db}'")
+        pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
+        pg_exec(admin, f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{db}'")
         try:
             assert enqueue_celery(sid) is True
             try:
@@ -185,7 +179,7 @@ def test_database_outage_is_retried_then_scored(backend, fresh_db, data_dir, red
             except AssertionError:
                 raise AssertionError("no retried transient error; worker log:\n" + log_path.read_text()[-4000:])
         finally:
-            _c._pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS true')
+            pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS true')
         wait_for(lambda: _sub(factory, sid).status in ("scored", "failed"), timeout=30)
     sub = _sub(factory, sid)
     assert sub.status == "scored" and sub.attempts == 1, (sub.error, log_path.read_text()[-3000:])

@@ -9,7 +9,7 @@ from service.admin import admin_command
 from service.app import create_app
 from service.server import prepare
 
-from .conftest import make_settings, write_case
+from tests.factories import make_settings, write_case
 
 
 def test_admin_commands(fresh_db, data_dir, capsys):

@@ -7,7 +7,7 @@ from service.ingest import Declared
 from solver.bundle import BundleReader, write_bundle
 from solver.fields import mm_to_voxel, ras_to_lps
 from solver.scoring import CaseTruth, score_field
-from tests.solver.test_bundle_scoring import affine_case
+from tests.factories import affine_case
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from service import crud
 from service.heartbeat import Heartbeat, expire_dead, scorer_alive, scorer_id
 from service.models import Score, Submission, utcnow
 
-from .conftest import add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
+from tests.factories import add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
 from .procs import Server, scores_locked, scoring_child, session_members, sqlite_write_locked, upload
 
 CASE = "fault-1"
@@ -285,7 +285,7 @@ def test_full_queue_answers_429_with_retry_after_and_stores_nothing(db, data_dir
 
     from service.app import create_app
 
-    from .conftest import Api, uploads_on_disk
+    from tests.factories import Api, uploads_on_disk
 
     settings = make_settings(data_dir, shared_engine.url.render_as_string(hide_password=False), max_queued=2)
     path = write_case(data_dir)

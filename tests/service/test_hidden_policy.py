@@ -9,8 +9,8 @@ gives the zero field's hidden per-case score z_k = mean |u| of case k. The polic
 import numpy as np
 import pytest
 
-from .conftest import register, truth_inverse, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, write_case
+from tests.factories import score_all
 
 N = 5
 C = 1e5
@@ -63,7 +63,7 @@ def test_differential_probe_recovers_nothing(api, hidden5):
     # 1. the probe as the issue ran it: one method, resubmissions overwrite one case at a time
     for cid in ids:
         assert api.upload(cid, _field(hidden5[cid], 0.0), method="probe").status_code == 202
-    _score_all(api)
+    score_all(api)
     a0 = _aggregate(api, "probe")
     recovered = {}
     for cid in ids:
@@ -71,12 +71,12 @@ def test_differential_probe_recovers_nothing(api, hidden5):
         for sign in (1, -1):
             r = api.upload(cid, _field(hidden5[cid], sign * C), method="probe")
             if r.status_code == 202:
-                _score_all(api)
+                score_all(api)
             else:  # refused: one scored submission per method and case
                 assert r.status_code == 409 and r.json()["error"]["code"] == "hidden_resubmission", r.text
             agg[sign] = _aggregate(api, "probe")
         api.upload(cid, _field(hidden5[cid], 0.0, np.float64), method="probe")  # restore zeros (new bytes)
-        _score_all(api)
+        score_all(api)
         recovered[cid] = _recover(a0, agg[1], agg[-1])
     _assert_not_recovered(recovered, true)
 
@@ -89,7 +89,7 @@ def test_differential_probe_recovers_nothing(api, hidden5):
             for other in ids:
                 f = _field(hidden5[other], sign * C if other == cid else 0.0)
                 assert api.upload(other, f, method=name).status_code == 202
-            _score_all(api)
+            score_all(api)
             agg[sign] = _aggregate(api, name)
         recovered[cid] = _recover(a0, agg[1], agg[-1])
     _assert_not_recovered(recovered, true)

@@ -11,8 +11,8 @@ from service import crud
 from service.models import Case, LatestScore
 from service.scoring import TruthCache, process_submission
 
-from .conftest import add_submission, make_settings, register, truth_inverse, write_case
-from .test_api import _score_all
+from tests.factories import add_submission, make_settings, register, truth_inverse, write_case
+from tests.factories import score_all
 
 
 def _latest(factory) -> list[tuple]:
@@ -73,7 +73,7 @@ def test_truth_uncertainty_beside_the_scores(api, data_dir):
         s.commit()
     for p, cid in zip(paths, ("u1", "u2")):
         api.upload(cid, truth_inverse(p) + 0.1, method="m")
-    _score_all(api)
+    score_all(api)
     b = api.client.get("/api/v1/leaderboard", params={"suite": "us"}).json()
     assert b["truth_uncertainty_mm"] == pytest.approx(0.03)
     assert "not significant" in b["uncertainty_note"]

@@ -5,15 +5,14 @@ import re
 
 import numpy as np
 import pytest
-from starlette.routing import Route
 
 from service import crud
 from service.leaderboard import IDENTITY, PERFECT
 from solver.fields import norm
 from solver.bundle import read_bundle
 
-from .conftest import new_team, register, truth_inverse, wait_for, write_case
-from .test_api import _score_all
+from tests.factories import new_team, register, truth_inverse, wait_for, write_case
+from tests.factories import get_paths, score_all
 
 
 @pytest.fixture
@@ -54,7 +53,7 @@ def test_ranks_aggregates_and_exports(api, suite):
         assert api.upload(cid, np.zeros_like(truth_inverse(p)), method="zero", runtime_s=3.0).status_code == 202
     other = new_team(api.factory, "other")
     assert api.upload("c1", truth_inverse(c1) + 0.1, method="partial", token=other).status_code == 202
-    _score_all(api)
+    score_all(api)
 
     b = _board(api)
     assert b["n_cases"] == 2 and b["unit"] == "mm" and b["better"] == "lower"
@@ -117,7 +116,7 @@ def test_latest_submission_per_method_and_case_counts(api, suite):
     c1, _ = suite
     api.upload("c1", np.zeros_like(truth_inverse(c1)), method="m")
     api.upload("c1", truth_inverse(c1), method="m")
-    _score_all(api)
+    score_all(api)
     b = _board(api, split="train")
     perfect, m = b["rows"][0], _methods(b)[0]
     assert m["cases_scored"] == 1 and m["mean"] == pytest.approx(perfect["mean"], abs=1e-6)
@@ -133,7 +132,7 @@ def hidden(api, data_dir):
 def test_hidden_suite_shows_aggregates_only_until_released(api, hidden):
     r = api.upload("h1", truth_inverse(hidden), method="exact")
     assert r.status_code == 202
-    _score_all(api)
+    score_all(api)
     sub = api.client.get(r.json()["status_url"]).json()
     assert sub["status"] == "scored" and sub["scores"] is None and sub["scores_hidden"] is True
     assert sub["warnings"] == []
@@ -161,7 +160,7 @@ def test_hidden_suite_filters_cannot_isolate_cases(api, data_dir):
         register(api.factory, p)
     for cid, p in paths.items():
         assert api.upload(cid, truth_inverse(p) + 0.25, method="m").status_code == 202
-    _score_all(api)
+    score_all(api)
     for params in ({"load_kind": "surface"}, {"load_kind": "pressure"}, {"split": "test", "load_kind": "surface"}):
         r = api.client.get("/api/v1/leaderboard", params={"suite": "hid3", **params})
         assert r.status_code == 403 and r.json()["error"]["code"] == "hidden_suite", params
@@ -175,7 +174,7 @@ def test_hidden_suite_filters_cannot_isolate_cases(api, data_dir):
     for cid, p in two.items():
         register(api.factory, p)
         assert api.upload(cid, truth_inverse(p) + (0.1 if cid == "t1" else 0.3), method="m").status_code == 202
-    _score_all(api)
+    score_all(api)
     row = api.client.get("/api/v1/leaderboard", params={"suite": "hid2"}).json()["rows"][-1]
     assert row["cases_scored"] == 2 and row["std"] is None and "(" not in row["display"]
 
@@ -186,25 +185,11 @@ TRUTH_NAMES = ["truth_forward.nii.gz", "truth_inverse.nii.gz", "truth_valid.nii.
                "forward", "inverse", "deformed_labels", "mesh.h5"]
 
 
-def get_paths(routes, prefix: str = "") -> list[str]:
-    """Every GET path of the app, walking included routers (FastAPI >= 0.16x wraps them)."""
-    out = []
-    for route in routes:
-        if isinstance(route, Route):
-            if "GET" in (route.methods or ()):
-                out.append(prefix + route.path)
-        elif hasattr(route, "original_router"):
-            out += get_paths(route.original_router.routes, prefix + route.include_context.prefix)
-        elif hasattr(route, "routes"):
-            out += get_paths(route.routes, prefix + getattr(route, "path", ""))
-    return out
-
-
 def test_no_route_serves_truth_of_a_hidden_case(api, hidden):
     from service.exports import PUBLIC_FILES
 
     sub = api.upload("h1", truth_inverse(hidden), method="exact").json()
-    _score_all(api)
+    score_all(api)
     values = {"case_id": "h1", "suite": "hid", "submission_id": str(sub["id"]), "name": None}
     import SimpleITK as sitk
 
@@ -244,7 +229,7 @@ def test_html_pages_escape_and_match_the_json(api, suite):
     r = api.upload("c1", truth_inverse(c1), method="<b>x</b>")
     assert r.status_code == 422 and r.json()["error"]["code"] == "bad_method_name"
     api.upload("c1", truth_inverse(c1), method="m", token=new_team(api.factory, "<b>x</b>"))  # team names are freer
-    _score_all(api)
+    score_all(api)
     assert "/leaderboard/s" in api.client.get("/").text
     page = api.client.get("/leaderboard/s")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
@@ -270,7 +255,7 @@ def test_new_scores_refresh_the_cache_debounced(api, suite):
     cache.debounce_s = 1.0
     api.upload("c1", truth_inverse(c1), method="m")
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # queued, not scored yet
-    _score_all(api)
+    score_all(api)
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # within debounce_s: the old board
     time.sleep(1.05)
     assert [r["kind"] for r in _board(api)["rows"]] == ["perfect"]  # stale, refreshed in the background
@@ -282,11 +267,11 @@ def test_hidden_suite_withholds_aggregates_over_a_subset_of_cases(api, data_dir)
     for p in paths:
         register(api.factory, p)
     api.upload("h1", truth_inverse(paths[0]), method="m")
-    _score_all(api)
+    score_all(api)
     row = api.client.get("/api/v1/leaderboard", params={"suite": "hid2"}).json()["rows"][1]
     assert (row["mean"], row["display"], row["cases_scored"], row["cases_missing"]) == (None, "incomplete", 1, 1)
     api.upload("h2", truth_inverse(paths[1]), method="m")
-    _score_all(api)
+    score_all(api)
     row = _settled_board(api, suite="hid2")["rows"][1]
     assert row["mean"] is not None and row["cases_missing"] == 0 and row["rank"] == 1
 
@@ -303,7 +288,7 @@ def test_stale_entry_is_served_then_refreshed(api, suite):
     c1, _ = suite
     api.client.app.state.board_cache.ttl_s = 0.2
     api.upload("c1", truth_inverse(c1), method="m")
-    _score_all(api)
+    score_all(api)
     before = _methods(_board(api))[0]["mean"]
     with api.factory() as s:  # bypasses the generation counter, as a Celery worker's write would
         s.execute(update(LatestScore).where(LatestScore.metric == "eps_abs", LatestScore.region == "domain")
@@ -322,11 +307,11 @@ def test_fast_path_answers_exactly_as_the_route(api, suite, db):
 
     from service.app import create_app
 
-    from .conftest import make_settings
+    from tests.factories import make_settings
 
     c1, _ = suite
     api.upload("c1", truth_inverse(c1), method="m")
-    _score_all(api)
+    score_all(api)
     cache = api.client.app.state.board_cache
     for params in ({"suite": "s", "region": "prostate"}, {"suite": "s", "format": "csv"}):
         qs = api.client.build_request("GET", "/api/v1/leaderboard", params=params).url.query  # raw bytes

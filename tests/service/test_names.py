@@ -10,8 +10,8 @@ from sqlalchemy import func, select
 
 from service.models import Method, Submission, Team
 
-from .conftest import register, truth_inverse, uploads_on_disk, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, uploads_on_disk, write_case
+from tests.factories import score_all
 
 BAD_METHOD_NAMES = {
     "formula": '=HYPERLINK("http://evil.example","x")',
@@ -55,7 +55,7 @@ def test_bad_team_names_are_refused(api, name):
 
     from service.app import create_app
 
-    from .conftest import make_settings
+    from tests.factories import make_settings
 
     before = _counts(api)
     app = create_app(make_settings(api.settings.data_dir, api.settings.database_url, admin_token="adm"),
@@ -69,13 +69,13 @@ def test_bad_team_names_are_refused(api, name):
 
 
 def test_good_names_pass_and_csv_cells_cannot_be_formulas(api, case):
-    from .conftest import new_team
+    from tests.factories import new_team
 
     for name in ("my-demons", "ants_syn.2", "v1+fast"):
         assert api.client.post("/api/v1/methods", headers=api.auth, json={"name": name}).status_code == 201
     token = new_team(api.factory, "Lab Ünïcode (TU)")
     assert api.upload("n1", truth_inverse(case), method="exact", token=token).status_code == 202
-    _score_all(api)
+    score_all(api)
     from service import leaderboard as lb
 
     board = {"suite": "=1+1", "region": "+x", "metric": "-y", "stat": "@z", "unit": "mm",

@@ -15,7 +15,7 @@ from service.app import create_app
 from service.models import Submission
 from service.observability import ContextFilter, JsonFormatter, RequestIdMiddleware, submission_id
 
-from .conftest import add_submission, make_settings, register, write_case
+from tests.factories import add_submission, make_settings, register, write_case
 
 
 def test_readyz_ok_then_names_each_dependency_that_is_down(api, data_dir, db, tmp_path):

@@ -19,7 +19,7 @@ from schemathesis.checks import not_a_server_error
 from service.app import create_app
 from service.db import make_engine, make_session_factory, migrate
 
-from .conftest import make_settings, new_team, register, write_case
+from tests.factories import make_settings, new_team, register, write_case
 
 ADMIN = "admin-secret-for-tests"
 

@@ -9,7 +9,7 @@ import pytest
 from service.orphans import in_use
 from service.storage import clean_tmp, commit_upload, find_orphans, lock_in_use, receive_upload, remove_orphans
 
-from .conftest import add_submission, make_settings, register, write_case
+from tests.factories import add_submission, make_settings, register, write_case
 
 
 def _old(path, age_s=7200.0):
@@ -65,11 +65,11 @@ def test_service_start_removes_temp_files_no_live_receiver_holds(db, settings):
 
 
 def test_a_received_upload_is_locked_until_committed_or_discarded(tmp_path):
-    from .test_storage import CT, _body
+    from tests.factories import MULTIPART_CT, multipart_body
 
     for finish in ("commit", "discard"):
-        body, _ = _body(1)
-        up = asyncio.run(receive_upload(CT, body, tmp_path / "uploads" / ".tmp", limit=4 << 20))
+        body, _ = multipart_body(1)
+        up = asyncio.run(receive_upload(MULTIPART_CT, body, tmp_path / "uploads" / ".tmp", limit=4 << 20))
         assert in_use(up.path) and clean_tmp(tmp_path / "uploads") == [] and up.path.exists()
         if finish == "commit":
             commit_upload(up, tmp_path, case_pk=1)

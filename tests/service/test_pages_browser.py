@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from .browser import REPO, browser, live_server
-from .conftest import truth_inverse, write_case
+from tests.factories import truth_inverse, write_case
 
 SCALES = (0.5, 2.0, 6.0)  # translation scale of each public case: small to large motion
 

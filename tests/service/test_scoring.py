@@ -10,7 +10,7 @@ from service.models import Score, Submission, utcnow
 from service.scoring import TruthCache, process_submission
 from solver.fields import norm
 
-from .conftest import add_submission, register, truth_inverse, write_case
+from tests.factories import add_submission, register, truth_inverse, write_case
 
 
 @pytest.fixture

@@ -1,6 +1,5 @@
 """Streaming upload parser: bounded memory, running byte limit, exact hash, nothing left behind."""
 import asyncio
-import hashlib
 
 import psutil
 import pytest
@@ -8,40 +7,16 @@ import pytest
 from service.api.errors import http_status
 from service.ingest import IngestError
 from service.storage import UploadTooLarge, commit_upload, receive_upload
-
-BOUNDARY = "----physregtest"
-CHUNK = 1 << 20
-
-
-def _body(n_chunks: int, filename: str = "f.npy", rss: list | None = None):
-    proc = psutil.Process()
-    head = (f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"method\"\r\n\r\nm\r\n"
-            f"--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"field\"; filename=\"{filename}\"\r\n"
-            "Content-Type: application/octet-stream\r\n\r\n").encode()
-    tail = f"\r\n--{BOUNDARY}\r\nContent-Disposition: form-data; name=\"units\"\r\n\r\nmm\r\n--{BOUNDARY}--\r\n".encode()
-    block = bytes(range(256)) * (CHUNK // 256)
-
-    async def gen():
-        yield head
-        for _ in range(n_chunks):
-            yield block
-            if rss is not None:
-                rss.append(proc.memory_info().rss)
-        yield tail
-
-    return gen(), hashlib.sha256(block * n_chunks).hexdigest() if n_chunks <= 8 else None
-
+from tests.factories import BOUNDARY, CHUNK, MULTIPART_CT, multipart_body
 
 def _run(coro):
     return asyncio.run(coro)
 
 
-CT = f"multipart/form-data; boundary={BOUNDARY}"
-
 
 def test_small_upload_round_trip(tmp_path):
-    body, sha = _body(3)
-    up = _run(receive_upload(CT, body, tmp_path / "tmp", limit=10 * CHUNK))
+    body, sha = multipart_body(3)
+    up = _run(receive_upload(MULTIPART_CT, body, tmp_path / "tmp", limit=10 * CHUNK))
     assert up.size == 3 * CHUNK and up.sha256 == sha and up.fields == {"method": "m", "units": "mm"}
     assert up.path.read_bytes() == (bytes(range(256)) * (CHUNK // 256)) * 3
     assert up.path.name.startswith("tmp-") and up.path.suffix == ".npy"
@@ -52,25 +27,25 @@ def test_small_upload_round_trip(tmp_path):
 def test_memory_stays_bounded_while_streaming_64_mib(tmp_path):
     rss = []
     base = psutil.Process().memory_info().rss
-    body, _ = _body(64, rss=rss)
-    up = _run(receive_upload(CT, body, tmp_path / "tmp", limit=100 * CHUNK))
+    body, _ = multipart_body(64, rss=rss)
+    up = _run(receive_upload(MULTIPART_CT, body, tmp_path / "tmp", limit=100 * CHUNK))
     assert up.size == 64 * CHUNK and up.path.stat().st_size == 64 * CHUNK
     growth = max(rss) - base
     assert growth < 16 * CHUNK, f"RSS grew by {growth / CHUNK:.1f} MiB for a 64 MiB upload"
 
 
 def test_running_limit_aborts_and_removes_the_temp_file(tmp_path):
-    body, _ = _body(20)
+    body, _ = multipart_body(20)
     with pytest.raises(UploadTooLarge) as exc:
-        _run(receive_upload(CT, body, tmp_path / "tmp", limit=5 * CHUNK))
+        _run(receive_upload(MULTIPART_CT, body, tmp_path / "tmp", limit=5 * CHUNK))
     assert http_status(exc.value) == 413
     assert list((tmp_path / "tmp").iterdir()) == []
 
 
 def test_unknown_format_is_refused_before_anything_is_written(tmp_path):
-    body, _ = _body(2, filename="f.exe")
+    body, _ = multipart_body(2, filename="f.exe")
     with pytest.raises(IngestError) as exc:
-        _run(receive_upload(CT, body, tmp_path / "tmp", limit=5 * CHUNK))
+        _run(receive_upload(MULTIPART_CT, body, tmp_path / "tmp", limit=5 * CHUNK))
     assert http_status(exc.value) == 415 and not (tmp_path / "tmp").exists()
 
 
@@ -80,5 +55,5 @@ def test_truncated_body_is_a_400(tmp_path):
         yield b"\0" * 1000
 
     with pytest.raises(IngestError) as exc:
-        _run(receive_upload(CT, gen(), tmp_path / "tmp", limit=5 * CHUNK))
+        _run(receive_upload(MULTIPART_CT, gen(), tmp_path / "tmp", limit=5 * CHUNK))
     assert http_status(exc.value) == 400 and list((tmp_path / "tmp").iterdir()) == []

@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 
 from service.models import Method, Submission
 
-from .conftest import register, uploads_on_disk, write_case
+from tests.factories import register, uploads_on_disk, write_case
 
 URL = "/api/v1/cases/affine-1/submissions"
 SHAPE = (16, 20, 24)
@@ -188,7 +188,7 @@ def _attack_files(api, tmp_path):
 
     from solver.grid import Grid
 
-    from .conftest import truth_inverse
+    from tests.factories import truth_inverse
 
     grid = Grid.from_dict(api.client.get("/api/v1/cases/affine-1").json()["grid"])
     secret = tmp_path / "secret.raw"
@@ -221,7 +221,7 @@ def test_files_pointing_at_server_files_are_refused_over_http(api, case, tmp_pat
 # -- malformed files, over HTTP ------------------------------------------------------
 
 def _case_grid():
-    from tests.solver.test_bundle_scoring import affine_case
+    from tests.factories import affine_case
 
     return affine_case().grid
 

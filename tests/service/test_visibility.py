@@ -8,9 +8,9 @@ import pytest
 
 from service import crud
 
-from .conftest import register, truth_inverse, write_case
-from .test_api import _score_all
-from .test_leaderboard import get_paths
+from tests.factories import register, truth_inverse, write_case
+from tests.factories import score_all
+from tests.factories import get_paths
 
 TRUTH_KEYS = ("magnitude_mm", "truth_self_score", "truth_uncertainty_mm", "truth_disp")
 
@@ -82,7 +82,7 @@ def test_hide_takes_effect_on_the_next_request(api, hidden2, monkeypatch, refres
 
     for cid, p in hidden2.items():
         assert api.upload(cid, truth_inverse(p) + 0.2, method="m").status_code == 202
-    _score_all(api)
+    score_all(api)
     assert _per_case(api).status_code == 403
     _set_release(api, True)
     first = _per_case(api)
@@ -130,7 +130,7 @@ def test_admin_cli_hide_refuses_the_cached_per_case_board(fresh_db, data_dir):
     from service.admin import admin_command
     from service.app import create_app
 
-    from .conftest import make_settings, new_team
+    from tests.factories import make_settings, new_team
 
     url, factory = fresh_db
     settings = make_settings(data_dir, url)

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from .conftest import register, truth_inverse, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, write_case
+from tests.factories import score_all
 
 pytest.importorskip("service.diagnostics")
 
@@ -16,7 +16,7 @@ def test_sign_flip_warns_on_public_cases_only(api, data_dir):
     register(api.factory, hid)
     a = api.upload("p1", -truth_inverse(pub), method="flipped").json()
     b = api.upload("h1", -truth_inverse(hid), method="flipped").json()
-    _score_all(api)
+    score_all(api)
     pa = api.client.get(a["status_url"]).json()
     pb = api.client.get(b["status_url"]).json()
     assert pa["status"] == pb["status"] == "scored"

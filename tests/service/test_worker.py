@@ -10,7 +10,7 @@ from service.models import Submission, utcnow
 from solver.fields import norm
 from solver.bundle import read_bundle
 
-from .conftest import Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
+from tests.factories import Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
 
 
 @pytest.fixture

@@ -5,35 +5,12 @@ import h5py
 import numpy as np
 import pytest
 
-from solver.bundle import (FORMAT_VERSION, BundleError, BundleReader, CaseBundle, export_public_nifti, read_bundle,
+from solver.bundle import (FORMAT_VERSION, BundleError, BundleReader, export_public_nifti, read_bundle,
                            write_bundle)
 from solver.fields import norm
 from solver.grid import Grid
 from solver.scoring import CaseTruth, score_field, truth_self_score
-
-
-def affine_case(case_id="affine-1", A=None, t=None):
-    grid = Grid(size=(24, 20, 16), spacing=(2.0, 2.0, 2.5), origin=(-20.0, -15.0, 0.0))
-    A = np.diag([0.02, -0.015, 0.01]) if A is None else A
-    t = np.array([1.0, -0.5, 0.8]) if t is None else t
-    x = grid.voxel_centers()
-    u = x @ A.T + t
-    M = np.linalg.inv(np.eye(3) + A)
-    w = x @ (M - np.eye(3)).T - M @ t
-    labels = np.ones(grid.shape, np.uint8)
-    labels[5:11, 6:14, 8:16] = 3
-    from solver.fields import sample_labels_displaced
-    deformed_labels = sample_labels_displaced(labels, grid, w)  # L'(y) = L(y + w(y))
-    valid = np.zeros(grid.shape, bool)
-    valid[3:-3, 3:-3, 3:-3] = True
-    return CaseBundle(case_id=case_id, suite="test", grid=grid, labels_table={0: "outside", 1: "soft_tissue", 3: "prostate"},
-                      reference_image=np.random.default_rng(0).normal(size=grid.shape).astype(np.float32),
-                      reference_labels=labels, deformed_image=np.zeros(grid.shape, np.float32),
-                      deformed_labels=deformed_labels, forward=u.astype(np.float32), inverse=w.astype(np.float32),
-                      valid=valid, scene={"name": "affine"}, stats={"dof": 3}, solver_version="test",
-                      mesh_nodes=np.vstack([np.zeros(3), np.eye(3)]), mesh_tets=np.array([[0, 1, 2, 3]]), mesh_material=np.array([1]),
-                      mesh_displacement=np.zeros((4, 3)), mesh_constrained=np.array([0]), mesh_loaded=np.array([], int),
-                      material_table={"1": {"name": "soft_tissue", "E_kPa": 1.0, "nu": 0.35}})
+from tests.factories import affine_case
 
 
 def test_bundle_round_trip(tmp_path):

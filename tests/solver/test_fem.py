@@ -4,18 +4,7 @@ import pytest
 from skfem import Basis, ElementTetP1, ElementVector, MeshTet
 
 from solver import fem
-
-
-def jittered_box(n=5, size=10.0, jitter=0.2, seed=0):
-    m = MeshTet.init_tensor(*[np.linspace(0.0, size, n)] * 3)
-    p = m.p.T.copy()
-    t = fem.orient_tets(p, m.t.T.copy())  # orient before jittering, so an inversion would show
-    h = size / (n - 1)
-    interior = np.all((p > 1e-9) & (p < size - 1e-9), axis=1)
-    rng = np.random.default_rng(seed)
-    p[interior] += rng.uniform(-jitter * h, jitter * h, (interior.sum(), 3))
-    assert fem.mesh_quality(p, t)["n_inverted"] == 0
-    return p, t
+from tests.factories import jittered_box
 
 
 def boundary_nodes(p, size=10.0):

@@ -7,7 +7,7 @@ from skfem.helpers import ddot, det, grad, inv, mul, transpose
 from solver import fem
 from solver.hyperelastic import FoldedFieldError, NeoHookean, follower_pressure, require_unfolded
 
-from .test_fem import jittered_box
+from tests.factories import jittered_box
 
 
 def _field(p, amp=0.15, seed=2):

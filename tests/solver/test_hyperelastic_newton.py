@@ -7,7 +7,7 @@ from solver.hyperelastic import FoldedFieldError, NeoHookean
 from solver.modelswitch import DETF_THRESHOLD, STRAIN_THRESHOLD, model_decision
 from solver.newton import NewtonError, NewtonSettings, solve_neo_hookean
 
-from .test_fem import jittered_box
+from tests.factories import jittered_box
 
 
 def _twist(p, angle, press):
@@ -141,7 +141,7 @@ def test_folded_field_is_never_written(tmp_path):
 
     from solver.bundle import read_bundle, write_bundle
 
-    from .test_bundle_scoring import affine_case
+    from tests.factories import affine_case
     case = affine_case()
     fold = np.zeros((4, 3))
     fold[1, 0] = -2.0                      # vertex 1 pushed through the opposite face: det F = -1

@@ -6,7 +6,7 @@ from scipy.spatial import cKDTree
 from solver.grid import Grid
 from solver.scoring import (MOVING_MM, PERIPROSTATIC_MM, REGIONS, CaseTruth, periprostatic_mask, region_masks,
                             score_field)
-from tests.solver.test_bundle_scoring import affine_case
+from tests.factories import affine_case
 
 TABLE = {0: "outside", 1: "soft_tissue", 3: "prostate"}
 
