@@ -147,6 +147,7 @@ def check(summary: dict, runs: dict, baseline: dict | None) -> list[str]:
 
 
 def drift(summary: dict, baseline: dict) -> list[str]:
+    """Failures where a score moved from the baseline by more than max(ABS_TOL_MM, REL_TOL x baseline), or the cases changed."""
     fails = []
     for method, s in summary.items():
         b = baseline["methods"].get(method)
@@ -185,6 +186,7 @@ def table(client) -> str:
 
 
 def main(argv=None) -> int:
+    """The CI scoring gate (see the module doc); writes ``--out`` JSON and returns the exit code, 1 on any failure."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cases-dir", default=os.environ.get("PHYSREG_CI_CASES", "data/cases"),
                     help="where pelvis-quick bundles are reused from or built into (default %(default)s)")

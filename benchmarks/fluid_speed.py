@@ -37,6 +37,7 @@ def images(size_xyz, spacing=2.0, seed=0):
 
 
 def demons_time(fixed, moving, spacing, n):
+    """Seconds for ``n`` SimpleITK demons iterations on (fixed, moving) (Z, Y, X) arrays at isotropic ``spacing`` mm."""
     f = sitk.GetImageFromArray(fixed)
     m = sitk.GetImageFromArray(moving)
     for im in (f, m):
@@ -50,6 +51,7 @@ def demons_time(fixed, moving, spacing, n):
 
 
 def fluid_time(fixed, moving, spacing, n):
+    """Seconds for ``n`` viscous-fluid steps (FluidState) on the same pair, default parameters."""
     t = time.perf_counter()
     st = FluidState(fixed, moving, np.zeros(fixed.shape + (3,), np.float32), (spacing,) * 3, FluidParams())
     for _ in range(n):
@@ -58,10 +60,12 @@ def fluid_time(fixed, moving, spacing, n):
 
 
 def per_iteration(fn, fixed, moving, spacing, n):
+    """Seconds per iteration of ``fn``: (time of 1 + n) minus (time of 1), over n, so set-up cancels."""
     return (fn(fixed, moving, spacing, 1 + n) - fn(fixed, moving, spacing, 1)) / n
 
 
 def main(argv=None) -> int:
+    """Time both methods per iteration on a smooth phantom pair; writes ``--out`` JSON, returns the exit code."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, nargs=3, default=[96, 72, 88], help="grid X Y Z (default: pelvis-v1's)")
     ap.add_argument("--spacing", type=float, default=2.0)

@@ -39,6 +39,7 @@ class State:
 
     @property
     def valid(self) -> bool:
+        """True when every element keeps det F > 0 (no inversion)."""
         return bool(np.all(self.J > 0))
 
 
@@ -74,6 +75,7 @@ class NeoHookean:
 
     @property
     def n_dof(self) -> int:
+        """Number of degrees of freedom, 3 N."""
         return 3 * len(self.nodes)
 
     def state(self, u) -> State:

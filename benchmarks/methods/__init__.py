@@ -63,6 +63,7 @@ def register(name: str, params: type[Params], description: str, pyramid: bool = 
 
 
 def get(name: str) -> MethodSpec:
+    """The registered method ``name`` (its parameter model, function and description); KeyError lists the known ones."""
     _load()
     if name not in REGISTRY:
         raise KeyError(f"unknown method {name!r}; known: {', '.join(sorted(REGISTRY))}")
@@ -70,6 +71,7 @@ def get(name: str) -> MethodSpec:
 
 
 def names() -> list[str]:
+    """Names of every registered method, sorted."""
     _load()
     return sorted(REGISTRY)
 

@@ -23,6 +23,7 @@ def normalized_pair(fixed: sitk.Image, moving: sitk.Image, sigma_vox: float = 0.
 
 
 def zero_field(image: sitk.Image) -> sitk.Image:
+    """A zero displacement field (vector image, float64) on ``image``'s grid."""
     z = np.zeros(sitk.GetArrayViewFromImage(image).shape + (3,), np.float64)
     out = sitk.GetImageFromArray(z, isVector=True)
     out.CopyInformation(image)
@@ -68,6 +69,7 @@ def field_array(field: sitk.Image) -> np.ndarray:
 
 
 def field_image(array: np.ndarray, like: sitk.Image) -> sitk.Image:
+    """A (Z, Y, X, 3) array as a float64 vector image with ``like``'s geometry."""
     out = sitk.GetImageFromArray(np.asarray(array, np.float64), isVector=True)
     out.CopyInformation(like)
     return out

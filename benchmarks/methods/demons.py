@@ -69,16 +69,19 @@ def _run(kind: str, reference, deformed, p):
 
 @register("demons", DemonsParams, "Thirion's demons (SimpleITK DemonsRegistrationFilter), field smoothed by σ")
 def demons(reference, deformed, p: DemonsParams):
+    """Thirion's demons over the pyramid; (displacement field image on the deformed grid, info)."""
     return _run("demons", reference, deformed, p)
 
 
 @register("diffeomorphic-demons", DemonsParams, "diffeomorphic demons (SimpleITK), field smoothed by σ")
 def diffeomorphic_demons(reference, deformed, p: DemonsParams):
+    """Diffeomorphic demons over the pyramid; (displacement field image, info)."""
     return _run("diffeomorphic", reference, deformed, p)
 
 
 @register("symmetric-demons", DemonsParams, "symmetric-forces demons (SimpleITK), field smoothed by σ")
 def symmetric_demons(reference, deformed, p: DemonsParams):
+    """Symmetric-forces demons over the pyramid; (displacement field image, info)."""
     return _run("symmetric", reference, deformed, p)
 
 
@@ -86,4 +89,5 @@ def symmetric_demons(reference, deformed, p: DemonsParams):
           "fluid-like demons: SimpleITK demons with SetSmoothUpdateField(True) (update smoothed, not the field); "
           "not a viscous-fluid model")
 def fluid_like_demons(reference, deformed, p: FluidLikeParams):
+    """Demons with the update field smoothed (SetSmoothUpdateField); (displacement field image, info)."""
     return _run("demons", reference, deformed, p)

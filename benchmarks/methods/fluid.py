@@ -113,6 +113,7 @@ class FluidState:
         return mse
 
     def regrid(self) -> None:
+        """Fold the current increment into the base map and resample the template: a new start."""
         self.base = compose(self.base, self.u, self.spacing)
         self.Mcur = self._resampled()
         self.u = np.zeros_like(self.u)
@@ -127,6 +128,7 @@ class FluidState:
 @register("viscous-fluid", FluidParams, "viscous fluid (Christensen et al. 1996): Navier–Lamé inverse by "
           "DST/DCT, material-derivative update, regridding")
 def viscous_fluid(reference, deformed, p: FluidParams):
+    """Viscous-fluid registration over the pyramid; (displacement field image, info with regrids and MSE)."""
     fixed, moving = normalized_pair(deformed, reference, p.image_sigma)
     info = {"regrids": [], "mse_first_last": []}
 

@@ -11,4 +11,5 @@ class IdentityParams(Params):
 
 @register("identity", IdentityParams, "the zero field (no registration)", pyramid=False)
 def identity(reference, deformed, params: IdentityParams):
+    """The zero field on the deformed grid, and an empty info dict."""
     return zero_field(deformed), {}

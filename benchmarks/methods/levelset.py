@@ -24,6 +24,7 @@ class LevelSetParams(Params):
 
 @register("level-set", LevelSetParams, "level-set motion (SimpleITK LevelSetMotionRegistrationFilter)")
 def level_set(reference, deformed, p: LevelSetParams):
+    """Level-set motion over the pyramid; (displacement field image, info with final metrics)."""
     fixed, moving = normalized_pair(deformed, reference, p.image_sigma)
     filt = sitk.LevelSetMotionRegistrationFilter()
     filt.SetNumberOfIterations(p.iterations)

@@ -48,6 +48,7 @@ def wavenumbers(shape: tuple[int, int, int], spacing: tuple[float, float, float]
 
 
 def transform(field: np.ndarray) -> np.ndarray:
+    """Mixed DST/DCT coefficients (3, Z+1, Y+1, X+1) of a component-last (Z, Y, X, 3) field (see transform_cf)."""
     return transform_cf(np.moveaxis(field, -1, 0))
 
 

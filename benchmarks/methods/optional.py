@@ -48,6 +48,7 @@ def _to_ants(img: sitk.Image):
 
 @register("ants-syn", AntsParams, "ANTsPy SyN (antspyx), CC, reg_iterations (100, 70, 50)")
 def ants_syn(reference, deformed, p: AntsParams):
+    """ANTsPy SyN; (displacement field image on the deformed grid, info); MethodUnavailable without antspyx."""
     try:
         import ants
     except ImportError as exc:
@@ -65,6 +66,7 @@ def ants_syn(reference, deformed, p: AntsParams):
 
 @register("elastix-bspline", ElastixParams, "itk-elastix B-spline, grid spacing / resolutions / iterations exposed")
 def elastix_bspline(reference, deformed, p: ElastixParams):
+    """elastix B-spline; (displacement field image on the deformed grid, {}); MethodUnavailable without itk-elastix."""
     try:
         import itk
     except ImportError as exc:
