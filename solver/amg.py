@@ -2,13 +2,8 @@
 the hierarchy (node-blocked when whole nodes are free) and one multigrid cycle as a preconditioner."""
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import scipy.sparse as sp
-
-if TYPE_CHECKING:
-    from solver.linsolve import SolverSettings
 
 
 def rigid_body_modes(nodes) -> np.ndarray:
@@ -77,8 +72,9 @@ def multigrid_cycle(ml, kind: str = "V"):
     return LinearOperator((n, n), matvec=apply, dtype=np.float64)
 
 
-def amg_hierarchy(A, B, settings: SolverSettings, blocked: bool):
-    """pyamg smoothed-aggregation hierarchy of the condensed SPD matrix A with near-null space B.
+def amg_hierarchy(A, B, settings, blocked: bool):
+    """pyamg smoothed-aggregation hierarchy of the condensed SPD matrix A with near-null space B
+    (settings: a linsolve.SolverSettings; not imported here, so the two modules form no cycle).
 
     When whole nodes are free (``blocked``), the free dofs keep the 3x3 node blocks: the setup then
     aggregates nodes (BSR input), which is faster, and the fine-level smoother still runs on
@@ -101,6 +97,6 @@ def amg_hierarchy(A, B, settings: SolverSettings, blocked: bool):
     return ml
 
 
-def preconditioner(ml, settings: SolverSettings):
+def preconditioner(ml, settings):
     """The multigrid cycle of ``settings.cycle`` as a linear operator (zero initial guess)."""
     return multigrid_cycle(ml, settings.cycle)
