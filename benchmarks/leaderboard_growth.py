@@ -148,6 +148,7 @@ def grow(db: Path, n_submissions: int, n_methods: int = 0) -> dict:
 
 
 def counts(db: Path) -> dict:
+    """Row counts of submissions, scores and latest_scores."""
     return {t: _rows(db, f"SELECT COUNT(*) FROM {t}")[0][0] for t in ("submissions", "scores", "latest_scores")}
 
 
@@ -199,7 +200,58 @@ def _summary(windows: list[dict], lat: list[float], rows_after: dict) -> dict:
             "windows_p99_ms": [w["p99_ms"] for w in windows]}
 
 
+def _databases(tmp: Path) -> tuple[dict, dict]:
+    """({name: server env}, {name: SQLite path}) of the fresh and the grown database."""
+    envs, dbs = {}, {}
+    for name in ("fresh", "grown"):
+        data = tmp / name
+        dbs[name] = data / "physreg.db"
+        envs[name] = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{dbs[name]}",
+                      "PHYSREG_BROKER_URL": "", "PHYSREG_SUBMISSIONS_PER_DAY": "0",
+                      "PHYSREG_TEAM_SUBMISSIONS_PER_DAY": "0", "PHYSREG_ACCESS_LOG": "0"}
+    return envs, dbs
+
+
+def _load_files(tmp: Path, bundles: dict) -> dict[str, list[tuple[str, Path]]]:
+    """The writers' uploads: distinct small fields, round robin over the cases, alternately per database."""
+    files: dict[str, list[tuple[str, Path]]] = {"fresh": [], "grown": []}
+    for n in range(400):
+        cid = f"growth-{n % N_CASES}"
+        fp = tmp / f"load-{n}.npy"
+        np.save(fp, (bundles[cid].inverse + np.float32(1e-4 * (n + 1))).astype(np.float32))
+        files["fresh" if n % 2 == 0 else "grown"].append((cid, fp))
+    return files
+
+
+def _alternate(envs: dict, tmp: Path, token: str, files: dict, args) -> tuple[dict, dict]:
+    """Both servers up at once; the mixed load alternates between them in windows. (windows, latencies) per name."""
+    window = args.duration / args.rounds
+    with Server(envs["fresh"], tmp / "server-fresh.log") as fresh, \
+            Server(envs["grown"], tmp / "server-grown.log") as grown:
+        servers = {"fresh": fresh, "grown": grown}
+        windows = {name: [] for name in servers}
+        lat = {name: [] for name in servers}
+        for r in range(args.rounds):
+            for name in (("fresh", "grown") if r % 2 == 0 else ("grown", "fresh")):
+                chunk = files[name][r * 40:(r + 1) * 40]
+                w = mixed_load(servers[name].url, token, chunk, window, args.readers)
+                lat[name] += w.pop("latencies_s")
+                windows[name].append(w)
+                log.info("round %d %s: p99 %.1f ms, %.0f req/s", r, name, w["p99_ms"], w["requests_per_s"])
+    return windows, lat
+
+
+def _side_by_side(results: dict) -> dict:
+    f, g = results["fresh"], results["grown"]
+    return {"score_rows": [f["rows_after"]["scores"], g["rows_after"]["scores"]],
+            "p99_ms": [f["p99_ms"], g["p99_ms"]], "p50_ms": [f["p50_ms"], g["p50_ms"]],
+            "requests_per_s": [f["requests_per_s"], g["requests_per_s"]],
+            "p99_grown_over_fresh": g["p99_ms"] / f["p99_ms"],
+            "board_query_ms_grown": {k: v["median_ms"] for k, v in results["query_ms_grown"].items()}}
+
+
 def main(argv: list[str] | None = None) -> dict:
+    """Both phases side by side; writes the JSON report to ``--out`` (server logs beside it) and returns it."""
     from solver.bundle import write_bundle
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -217,13 +269,7 @@ def main(argv: list[str] | None = None) -> dict:
                                "them in windows, so both see the same machine noise"}
     with tempfile.TemporaryDirectory(prefix="physreg-growth-") as tmp:
         tmp = Path(tmp)
-        envs, dbs = {}, {}
-        for name in ("fresh", "grown"):
-            data = tmp / name
-            dbs[name] = data / "physreg.db"
-            envs[name] = {"PHYSREG_DATA_DIR": str(data), "PHYSREG_DATABASE_URL": f"sqlite:///{dbs[name]}",
-                          "PHYSREG_BROKER_URL": "", "PHYSREG_SUBMISSIONS_PER_DAY": "0",
-                          "PHYSREG_TEAM_SUBMISSIONS_PER_DAY": "0", "PHYSREG_ACCESS_LOG": "0"}
+        envs, dbs = _databases(tmp)
         bundles = {}
         for k in range(N_CASES):
             cid = f"growth-{k}"
@@ -235,37 +281,14 @@ def main(argv: list[str] | None = None) -> dict:
         results["fresh_rows"] = counts(dbs["fresh"])
         results["grown_rows"] = grow(dbs["grown"], args.submissions)
         results["query_ms_grown"] = query_ms(dbs["grown"])
-        files = {name: [] for name in envs}
-        for n in range(400):  # the writers' uploads: distinct small fields, round robin over the cases
-            cid = f"growth-{n % N_CASES}"
-            fp = tmp / f"load-{n}.npy"
-            np.save(fp, (bundles[cid].inverse + np.float32(1e-4 * (n + 1))).astype(np.float32))
-            files["fresh" if n % 2 == 0 else "grown"].append((cid, fp))
-        window = args.duration / args.rounds
-        with Server(envs["fresh"], tmp / "server-fresh.log") as fresh, \
-                Server(envs["grown"], tmp / "server-grown.log") as grown:
-            servers = {"fresh": fresh, "grown": grown}
-            windows = {name: [] for name in servers}
-            lat = {name: [] for name in servers}
-            for r in range(args.rounds):
-                for name in (("fresh", "grown") if r % 2 == 0 else ("grown", "fresh")):
-                    chunk = files[name][r * 40:(r + 1) * 40]
-                    w = mixed_load(servers[name].url, token, chunk, window, args.readers)
-                    lat[name] += w.pop("latencies_s")
-                    windows[name].append(w)
-                    log.info("round %d %s: p99 %.1f ms, %.0f req/s", r, name, w["p99_ms"], w["requests_per_s"])
-        for name in servers:
+        windows, lat = _alternate(envs, tmp, token, _load_files(tmp, bundles), args)
+        for name in windows:
             results[name] = _summary(windows[name], lat[name], counts(dbs[name]))
         logs = Path(args.out).with_suffix(".logs")
         logs.mkdir(parents=True, exist_ok=True)
         for f in tmp.glob("server-*.log"):
             shutil.copy(f, logs / f.name)
-    f, g = results["fresh"], results["grown"]
-    results["side_by_side"] = {"score_rows": [f["rows_after"]["scores"], g["rows_after"]["scores"]],
-                               "p99_ms": [f["p99_ms"], g["p99_ms"]], "p50_ms": [f["p50_ms"], g["p50_ms"]],
-                               "requests_per_s": [f["requests_per_s"], g["requests_per_s"]],
-                               "p99_grown_over_fresh": g["p99_ms"] / f["p99_ms"],
-                               "board_query_ms_grown": {k: v["median_ms"] for k, v in results["query_ms_grown"].items()}}
+    results["side_by_side"] = _side_by_side(results)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(results, indent=2, default=str))
