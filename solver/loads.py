@@ -145,7 +145,7 @@ def _bladder_filling(pts: np.ndarray, labels: np.ndarray, grid: Grid, load, xyz:
     pb = xyz[bl]
     a = np.array([pb[:, 0].mean(), pb[:, 1].mean(), pb[:, 2].min()])
     H = max(float(pb[:, 2].max() - a[2]), 1e-6)
-    R = _tilt(getattr(load, "bladder_tilt_deg", (0.0, 0.0)))
+    R = tilt_matrix(getattr(load, "bladder_tilt_deg", (0.0, 0.0)))
     d = (pts - a) @ R                            # coordinates in the frame of the growth axis R e_z
     desc = float(load.bladder_base_descent_mm)
     rate = (db + desc) / H                       # dilation rate (strain) of the bladder
@@ -199,7 +199,7 @@ def _rectal_distension(pts: np.ndarray, labels: np.ndarray, grid: Grid, load, xy
     return V
 
 
-def _tilt(deg) -> np.ndarray:
+def tilt_matrix(deg) -> np.ndarray:
     """Rotation about x by deg[0], then about y by deg[1] (degrees); identity for (0, 0)."""
     ax, ay = np.deg2rad(np.asarray(deg, float))
     rx = np.array([[1, 0, 0], [0, np.cos(ax), -np.sin(ax)], [0, np.sin(ax), np.cos(ax)]])

@@ -6,7 +6,7 @@ from scipy import ndimage
 from solver import labels as L
 from solver.anatomy import build_anatomy
 from solver.load_draws import draw_pressure_load, draw_surface_load
-from solver.loads import _tilt, parametric_displacement
+from solver.loads import parametric_displacement, tilt_matrix
 from solver.scene import GridSpec, RectalSegment, Scene, SurfaceLoad
 
 BLADDER_ONLY = dict(rectum_distension_mm=0.0, bladder_change_mm=3.0, bladder_base_descent_mm=2.0)
@@ -51,7 +51,7 @@ def test_shift_translates_the_bladder_and_tilt_rotates_its_growth(anat):
     np.testing.assert_allclose(vs - v0, np.broadcast_to([1.0, -2.0, 0.5], v0.shape), atol=1e-12)
     # tilted growth at p equals R times the untilted growth at a + R^T (p - a), inside the bladder
     a = _base(anat)
-    R = _tilt((20.0, -10.0))
+    R = tilt_matrix((20.0, -10.0))
     q = a + (p - a) @ R
     inside = deep[tuple(np.clip(np.rint(anat.grid.physical_to_index(q)[:, ::-1]).astype(int), 0,
                                 np.array(anat.grid.shape) - 1).T)]
