@@ -4,8 +4,13 @@ never from another test module or a conftest."""
 from __future__ import annotations
 
 import hashlib
+import os
+import signal
+import subprocess
+import sys
 import time
 import uuid
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -87,6 +92,11 @@ def score_all(api) -> list[int]:
     for sid in ids:
         process_submission(sid, api.factory, api.settings, cache=TruthCache(2))
     return ids
+
+
+REPO = Path(__file__).resolve().parents[1]
+REDIS_URL = "redis://127.0.0.1:6379/0"  # the real Redis of the Celery tests
+LEASE_S = 3.0  # their scoring lease, s
 
 
 # -- the service's test database -----------------------------------------------------
@@ -281,3 +291,22 @@ def multipart_body(n_chunks: int, filename: str = "f.npy", rss: list | None = No
         yield tail
 
     return gen(), hashlib.sha256(block * n_chunks).hexdigest() if n_chunks <= 8 else None
+
+
+@contextmanager
+def celery_worker(redis_env, data_dir: Path, db_url: str, log_path: Path):
+    """``physreg worker`` on the ``redis_env`` broker in its own session for the block; SIGTERM, then SIGKILL."""
+    env = {**os.environ, **redis_env["env"], "PHYSREG_DATA_DIR": str(data_dir), "PHYSREG_DATABASE_URL": db_url}
+    with open(log_path, "ab") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "physreg", "worker"], cwd=REPO, env=env,
+                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()

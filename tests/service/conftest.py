@@ -22,7 +22,7 @@ import pytest
 
 from service.config import Settings
 from service.db import make_engine, make_session_factory, migrate
-from tests.factories import PG_HOST, PG_USERS, Api, make_settings, new_team, pg_admin_url, pg_exec
+from tests.factories import LEASE_S, PG_HOST, PG_USERS, REDIS_URL, Api, make_settings, new_team, pg_admin_url, pg_exec
 
 @dataclass
 class Backend:
@@ -166,3 +166,37 @@ def api(db, settings):
     app = create_app(settings, session_factory=db)
     with TestClient(app) as client:
         yield Api(client, new_team(db), settings, db)
+
+
+# -- the real Redis (Celery tests) -------------------------------------------------------
+@pytest.fixture(scope="module")
+def redis_env():
+    """The real Redis with a queue and key prefix of this module's own (skipped without Redis, failed under CI)."""
+    import redis
+
+    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
+    try:
+        client.ping()
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("CI"):
+            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
+        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
+    tag = f"physreg-test-{uuid.uuid4().hex[:10]}"
+    env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_CELERY_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
+           "PHYSREG_LEASE_S": str(LEASE_S), "PHYSREG_SWEEP_INTERVAL_S": "0.5",
+           "PHYSREG_CELERY_VISIBILITY_TIMEOUT_S": "5", "PHYSREG_CELERY_RESTORE_INTERVAL_S": "0.2",
+           "PHYSREG_CELERY_RETRY_BACKOFF_S": "0.3", "PHYSREG_CELERY_RETRY_BACKOFF_MAX_S": "1",
+           "PHYSREG_CELERY_MAX_RETRIES": "10"}
+    mp = pytest.MonkeyPatch()
+    for k, v in env.items():  # this process publishes with the same settings as the workers
+        mp.setenv(k, v)
+    from service.tasks import runtime
+    runtime.cache_clear()
+    try:
+        yield {"env": env, "redis": client, "prefix": tag + ":", "queue": tag}
+    finally:
+        mp.undo()
+        runtime.cache_clear()
+        for key in client.scan_iter(match=f"*{tag}*"):
+            client.delete(key)
+        client.close()

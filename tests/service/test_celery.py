@@ -11,8 +11,6 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -20,61 +18,10 @@ from sqlalchemy import func, select
 
 from service import crud
 from service.models import Score, Submission
-from tests.factories import add_submission, make_settings, pg_admin_url, pg_exec, register, truth_inverse, wait_for, write_case
+from tests.factories import (LEASE_S, REDIS_URL, add_submission, celery_worker, make_settings, pg_admin_url, pg_exec,
+                             register, truth_inverse, wait_for, write_case)
 
-REDIS_URL = "redis://127.0.0.1:6379/0"
 REPO = Path(__file__).resolve().parents[2]
-LEASE_S = 3.0
-
-
-@pytest.fixture(scope="module")
-def redis_env():
-    import redis
-
-    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-    try:
-        client.ping()
-    except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
-        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
-    tag = f"physreg-test-{uuid.uuid4().hex[:10]}"
-    env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_CELERY_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
-           "PHYSREG_LEASE_S": str(LEASE_S), "PHYSREG_SWEEP_INTERVAL_S": "0.5",
-           "PHYSREG_CELERY_VISIBILITY_TIMEOUT_S": "5", "PHYSREG_CELERY_RESTORE_INTERVAL_S": "0.2",
-           "PHYSREG_CELERY_RETRY_BACKOFF_S": "0.3", "PHYSREG_CELERY_RETRY_BACKOFF_MAX_S": "1",
-           "PHYSREG_CELERY_MAX_RETRIES": "10"}
-    mp = pytest.MonkeyPatch()
-    for k, v in env.items():  # this process publishes with the same settings as the workers
-        mp.setenv(k, v)
-    from service.tasks import runtime
-    runtime.cache_clear()
-    try:
-        yield {"env": env, "redis": client, "prefix": tag + ":", "queue": tag}
-    finally:
-        mp.undo()
-        runtime.cache_clear()
-        for key in client.scan_iter(match=f"*{tag}*"):
-            client.delete(key)
-        client.close()
-
-
-@contextmanager
-def celery_worker(redis_env, data_dir: Path, db_url: str, log_path: Path):
-    env = {**os.environ, **redis_env["env"], "PHYSREG_DATA_DIR": str(data_dir), "PHYSREG_DATABASE_URL": db_url}
-    with open(log_path, "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "physreg", "worker"], cwd=REPO, env=env,
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
 
 
 def _sub(factory, sid) -> Submission:

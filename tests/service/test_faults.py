@@ -233,7 +233,7 @@ def test_clean_tmp_keeps_recent_files_then_removes_them_once_untouched(tmp_path)
 
 
 # -- broker down ---------------------------------------------------------------------
-from .test_celery import celery_worker, redis_env  # noqa: E402,F401 - the real Redis fixture
+from tests.factories import celery_worker  # noqa: E402 (redis_env is a conftest fixture)
 
 
 def test_broker_down_uploads_return_fast_and_the_sweep_publishes_them(world, redis_env):
