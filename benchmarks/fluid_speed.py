@@ -21,7 +21,7 @@ import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
-from .methods.fluid import FluidParams, FluidState, _warp
+from .methods.fluid import FluidParams, FluidState, warp
 
 
 def images(size_xyz, spacing=2.0, seed=0):
@@ -32,11 +32,12 @@ def images(size_xyz, spacing=2.0, seed=0):
     moving /= moving.std()
     u = np.stack([ndimage.gaussian_filter(rng.normal(size=shape), 8.0) for _ in range(3)], -1)
     u *= 2.0 * spacing / np.abs(u).max()
-    fixed = _warp(moving, np.moveaxis(u, -1, 0), (spacing,) * 3)
+    fixed = warp(moving, np.moveaxis(u, -1, 0), (spacing,) * 3)
     return fixed.astype(np.float32), moving.astype(np.float32)
 
 
 def demons_time(fixed, moving, spacing, n):
+    """Seconds for ``n`` SimpleITK demons iterations on (fixed, moving) (Z, Y, X) arrays at isotropic ``spacing`` mm."""
     f = sitk.GetImageFromArray(fixed)
     m = sitk.GetImageFromArray(moving)
     for im in (f, m):
@@ -50,6 +51,7 @@ def demons_time(fixed, moving, spacing, n):
 
 
 def fluid_time(fixed, moving, spacing, n):
+    """Seconds for ``n`` viscous-fluid steps (FluidState) on the same pair, default parameters."""
     t = time.perf_counter()
     st = FluidState(fixed, moving, np.zeros(fixed.shape + (3,), np.float32), (spacing,) * 3, FluidParams())
     for _ in range(n):
@@ -58,10 +60,12 @@ def fluid_time(fixed, moving, spacing, n):
 
 
 def per_iteration(fn, fixed, moving, spacing, n):
+    """Seconds per iteration of ``fn``: (time of 1 + n) minus (time of 1), over n, so set-up cancels."""
     return (fn(fixed, moving, spacing, 1 + n) - fn(fixed, moving, spacing, 1)) / n
 
 
 def main(argv=None) -> int:
+    """Time both methods per iteration on a smooth phantom pair; writes ``--out`` JSON, returns the exit code."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, nargs=3, default=[96, 72, 88], help="grid X Y Z (default: pelvis-v1's)")
     ap.add_argument("--spacing", type=float, default=2.0)

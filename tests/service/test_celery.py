@@ -11,76 +11,17 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 from sqlalchemy import func, select
 
-# Until the service milestone (models, crud, fixtures) is merged, there is nothing to test against.
-pytest.importorskip("service.models")
-_c = pytest.importorskip("tests.service.conftest")
+from service import crud
+from service.models import Score, Submission
+from tests.factories import (LEASE_S, REDIS_URL, add_submission, celery_worker, make_settings, pg_admin_url, pg_exec,
+                             register, truth_inverse, wait_for, write_case)
 
-from service import crud  # noqa: E402
-from service.models import Score, Submission  # noqa: E402
-
-add_submission, make_settings, register = _c.add_submission, _c.make_settings, _c.register
-truth_inverse, wait_for, write_case = _c.truth_inverse, _c.wait_for, _c.write_case
-
-REDIS_URL = "redis://127.0.0.1:6379/0"
 REPO = Path(__file__).resolve().parents[2]
-LEASE_S = 3.0
-
-
-@pytest.fixture(scope="module")
-def redis_env():
-    import redis
-
-    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-    try:
-        client.ping()
-    except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
-        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
-    tag = f"physreg-test-{uuid.uuid4().hex[:10]}"
-    env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_CELERY_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
-           "PHYSREG_LEASE_S": str(LEASE_S), "PHYSREG_SWEEP_INTERVAL_S": "0.5",
-           "PHYSREG_CELERY_VISIBILITY_TIMEOUT_S": "5", "PHYSREG_CELERY_RESTORE_INTERVAL_S": "0.2",
-           "PHYSREG_CELERY_RETRY_BACKOFF_S": "0.3", "PHYSREG_CELERY_RETRY_BACKOFF_MAX_S": "1",
-           "PHYSREG_CELERY_MAX_RETRIES": "10"}
-    mp = pytest.MonkeyPatch()
-    for k, v in env.items():  # this process publishes with the same settings as the workers
-        mp.setenv(k, v)
-    from service.tasks import runtime
-    runtime.cache_clear()
-    try:
-        yield {"env": env, "redis": client, "prefix": tag + ":", "queue": tag}
-    finally:
-        mp.undo()
-        runtime.cache_clear()
-        for key in client.scan_iter(match=f"*{tag}*"):
-            client.delete(key)
-        client.close()
-
-
-@contextmanager
-def celery_worker(redis_env, data_dir: Path, db_url: str, log_path: Path):
-    env = {**os.environ, **redis_env["env"], "PHYSREG_DATA_DIR": str(data_dir), "PHYSREG_DATABASE_URL": db_url}
-    with open(log_path, "ab") as log:
-        proc = subprocess.Popen([sys.executable, "-m", "physreg", "worker"], cwd=REPO, env=env,
-                                stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
 
 
 def _sub(factory, sid) -> Submission:
@@ -169,15 +110,15 @@ def test_database_outage_is_retried_then_scored(backend, fresh_db, data_dir, red
     url, factory = fresh_db
     case = write_case(data_dir)
     register(factory, case)
-    admin, db = _c._pg_admin_url(), url.rsplit("/", 1)[1]
+    admin, db = pg_admin_url(), url.rsplit("/", 1)[1]
     log_path = tmp_path / "worker.log"
     with celery_worker(redis_env, data_dir, url, log_path):
         wait_for(lambda: b" ready." in log_path.read_bytes(), timeout=30)
         # Added after the worker's start-up sweep, so that the only message is the one sent while the
         # database is down (a start-up publish could be claimed before the outage begins).
         sid = add_submission(factory, _settings(data_dir, url, redis_env), "affine-1", truth_inverse(case))
-        _c._pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
-        _c._pg_exec(admin, f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{db}'")
+        pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
+        pg_exec(admin, f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{db}'")
         try:
             assert enqueue_celery(sid) is True
             try:
@@ -185,7 +126,7 @@ def test_database_outage_is_retried_then_scored(backend, fresh_db, data_dir, red
             except AssertionError:
                 raise AssertionError("no retried transient error; worker log:\n" + log_path.read_text()[-4000:])
         finally:
-            _c._pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS true')
+            pg_exec(admin, f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS true')
         wait_for(lambda: _sub(factory, sid).status in ("scored", "failed"), timeout=30)
     sub = _sub(factory, sid)
     assert sub.status == "scored" and sub.attempts == 1, (sub.error, log_path.read_text()[-3000:])
