@@ -154,9 +154,9 @@ def run_celery(settings, concurrency: int | None = None) -> int:
 
 def broker_queue_length(app, queue: str) -> int | None:
     """Messages waiting on the broker's ``queue`` (Redis: the list's length), None when it cannot be read."""
-    try:
+    try:  # a declare that is not passive: Redis keeps no empty list, so a passive one finds no empty queue
         with app.connection_for_read() as conn:
-            return int(conn.default_channel.queue_declare(queue=queue, passive=True).message_count)
+            return int(conn.default_channel.queue_declare(queue=queue).message_count)
     except Exception:  # noqa: BLE001 - unknown: the start-up sweep then republishes everything queued
         log.warning("could not read the length of broker queue %s", queue, exc_info=True)
         return None

@@ -165,3 +165,32 @@ def test_worker_without_broker_runs_the_embedded_worker(fresh_db, data_dir, tmp_
     assert _sub(factory, sid).status == "scored", log_path.read_text()[-3000:]
     assert rc == 0
     _assert_scored_like_solver(factory, sid)
+
+
+def test_start_up_sweep_republishes_only_what_the_broker_lost(fresh_db, data_dir, redis_env):
+    """A backlog already on the broker is not published again by a starting worker (each start would add one
+    delivery per queued row); an empty broker (restarted without its data) gets every queued row again."""
+    from service.tasks import app, enqueue_celery, runtime
+    from service.worker import LeaseSweeper, broker_queue_length
+
+    url, factory = fresh_db
+    case = write_case(data_dir)
+    register(factory, case)
+    settings = _settings(data_dir, url, redis_env)
+    sids = [add_submission(factory, settings, "affine-1", truth_inverse(case), method=f"m{i}") for i in range(3)]
+    queue = runtime().celery.queue
+    assert broker_queue_length(app, queue) == 0
+    assert all(enqueue_celery(sid) is True for sid in sids)
+    assert broker_queue_length(app, queue) == 3
+
+    published: list[int] = []
+    LeaseSweeper(factory, settings, published.append).start_with_full_sweep(
+        lambda: broker_queue_length(app, queue)).stop()
+    assert published == []  # all three are on the broker
+    assert redis_env["redis"].delete(redis_env["prefix"] + queue) == 1  # the broker lost them
+    LeaseSweeper(factory, settings, published.append).start_with_full_sweep(
+        lambda: broker_queue_length(app, queue)).stop()
+    assert sorted(published) == sorted(sids)
+    published.clear()
+    LeaseSweeper(factory, settings, published.append).start_with_full_sweep(lambda: None).stop()
+    assert sorted(published) == sorted(sids)  # unknown queue length: republish, duplicates are no-ops
