@@ -185,7 +185,7 @@ def test_entrypoints_in_a_fresh_venv_migrate_serve_and_score_on_postgres_and_red
     import numpy as np
     from sqlalchemy import create_engine, text
 
-    from tests.service.conftest import truth_inverse, write_case
+    from tests.factories import truth_inverse, write_case
 
     env = stack["env"]
     where = subprocess.run([f"{env['PHYSREG_VENV']}/bin/python", "-c", "import service; print(service.__file__)"],

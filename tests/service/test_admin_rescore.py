@@ -20,7 +20,7 @@ from service.admin import admin_command
 from service.models import LatestScore, OutboxEntry, Score, Submission
 from service.scoring import process_submission
 
-from .conftest import add_submission, make_settings, register, truth_inverse, write_case
+from tests.factories import add_submission, make_settings, register, truth_inverse, write_case
 
 
 def _rescore(settings, method, suite=None) -> int:

@@ -8,7 +8,7 @@ from service import crud
 from service.admin import admin_command, database_label
 from service.app import create_app
 
-from .conftest import make_settings
+from tests.factories import make_settings
 
 ADMIN = {"Authorization": "Bearer s3cret"}
 

@@ -106,7 +106,7 @@ def test_registered_bundle_is_scored_and_exported_through_the_store(fresh_db, da
     from service.registry import register_cases
     from service.scoring import process_submission
 
-    from .conftest import add_submission, make_settings, truth_inverse, write_case
+    from tests.factories import add_submission, make_settings, truth_inverse, write_case
 
     url, factory = fresh_db
     settings = make_settings(data_dir, url)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from html import escape
 
-from .conftest import register, truth_inverse, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, write_case
+from tests.factories import score_all as _score_all
 
 
 def test_method_detail_scores_history_and_page(api, data_dir):

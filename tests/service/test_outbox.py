@@ -19,8 +19,8 @@ from sqlalchemy import func, select, update
 from service import crud, outbox
 from service.models import OutboxEntry, Score, Submission
 
-from .conftest import Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
-from .test_celery import REPO, celery_worker
+from tests.factories import Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
+from tests.factories import REPO, celery_worker
 
 REDIS_URL = "redis://127.0.0.1:6379/7"
 DEAD_BROKER = "redis://127.0.0.1:1/0"

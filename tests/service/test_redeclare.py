@@ -5,8 +5,8 @@ import io
 
 import numpy as np
 
-from .conftest import register, truth_inverse, wait_for, write_case
-from .test_api import _score_all
+from tests.factories import register, truth_inverse, wait_for, write_case
+from tests.factories import score_all as _score_all
 
 T = [3.0, -2.0, 4.0]
 

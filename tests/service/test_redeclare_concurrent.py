@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 
 from .browser import live_server
-from .conftest import truth_inverse, write_case
+from tests.factories import truth_inverse, write_case
 
 REPO = Path(__file__).resolve().parents[2]
 

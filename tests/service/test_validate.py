@@ -9,7 +9,7 @@ from sqlalchemy import func, select
 from service.models import Submission
 from solver.fields import ras_to_lps
 
-from .conftest import register, truth_inverse, uploads_on_disk, write_case
+from tests.factories import register, truth_inverse, uploads_on_disk, write_case
 
 T = [3.0, -2.0, 4.0]
 
