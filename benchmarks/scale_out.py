@@ -7,9 +7,9 @@
     (region, metric), the same count for all, ``attempts`` = 1, and the worker logs name it scored once.
 (b) throughput: N uploads queued first, then 1 worker started (then, afresh, 2); submissions per
     second from the first ``started_at`` to the last ``finished_at`` the API reports; the ratio.
-    Both runs are checked as (a) too. Each ``physreg worker`` start republishes every queued row
-    (service.worker's full sweep), so a backlog is delivered more than once: the claim refuses the
-    duplicates ("not claimable" in the log, counted), but they share the workers' time.
+    Both runs are checked as (a) too. Deliveries are counted: a worker's start republishes the queued
+    rows only when the broker holds fewer messages than there are queued rows (service.worker), and the
+    claim refuses any duplicate ("not claimable" in the log, counted).
 (c) ``build-suite --distributed`` of ``--suite`` (its first ``--cases`` cases) with 1 build worker,
     then 2 (``physreg build-worker``), the same hidden secret both times; wall time and ratio.
     ``--suite tiny`` is a 1-anatomy 4 mm suite for smoke runs. pelvis-quick takes about 11 min
