@@ -19,6 +19,7 @@ import numpy as np
 
 from .fields import (check_field, composition_residual, jacobian_determinant, norm, sample_field,
                      sample_labels_displaced)
+from .fastscore import MAX_REGIONS, kernels_choice, score_compiled
 from .grid import Grid
 
 log = logging.getLogger(__name__)
@@ -82,6 +83,14 @@ class CaseTruth:
                    valid=reader.array("truth/valid").astype(bool),
                    reference_labels=reader.array("reference/labels"),
                    deformed_labels=reader.array("deformed/labels"), labels_table=reader.labels_table)
+
+    def cached(self, key: str, build):
+        """A per-case value built once by ``build()`` and kept on this truth (the scorer's layouts)."""
+        cached = self.__dict__.get("_" + key)
+        if cached is None:
+            cached = build()
+            self.__dict__["_" + key] = cached
+        return cached
 
     def deformed_valid(self) -> np.ndarray:
         """Validity mask carried to the deformed grid through the exact inverse (cached)."""
@@ -157,13 +166,22 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def score_field(truth: CaseTruth, field: np.ndarray, convention: str = "inverse",
-                rel_floor_mm: float = REL_FLOOR_MM) -> dict[str, dict[str, dict[str, float]]]:
+                rel_floor_mm: float = REL_FLOOR_MM, kernels: str | None = None) -> dict[str, dict[str, dict[str, float]]]:
     """Score a canonical field (Z, Y, X, 3), mm, LPS, on the case grid.
 
-    Returns ``{region: {metric: {stat: value}}}``; scalar metrics carry only ``mean``.
+    Returns ``{region: {metric: {stat: value}}}``; scalar metrics carry only ``mean``. ``kernels``:
+    ``"numba"`` (compiled, :mod:`solver.fastscore`) or ``"numpy"``; default ``$PHYSREG_KERNELS`` or numba.
+    Both give the same numbers to rounding (tests/solver/test_kernels.py).
     """
     if convention not in CONVENTIONS:
         raise ValueError(f"convention must be one of {CONVENTIONS}, got {convention!r}")
+    if kernels_choice(kernels) == "numba" and len(truth.regions("reference")) <= MAX_REGIONS:
+        return score_compiled(truth, field, convention, rel_floor_mm, _stats)
+    return _score_numpy(truth, field, convention, rel_floor_mm)
+
+
+def _score_numpy(truth: CaseTruth, field: np.ndarray, convention: str, rel_floor_mm: float) -> dict:
+    """The pure-numpy scorer: full-size temporaries and a boolean index per region and metric."""
     grid = truth.grid
     check_field(field, grid, "submitted field")
     field = np.asarray(field, dtype=np.float64)
