@@ -31,7 +31,7 @@ from . import crud
 from .config import Settings
 from .db import writing
 from .heartbeat import Heartbeat, expire_dead
-from .scoring import TruthCache, bump_generation, process_submission
+from .scoring import TruthCache, bump_generation, process_submission, warm_kernels
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +67,7 @@ def _child_init(settings_values: dict, parent_pid: int) -> None:
     from .db import make_engine, make_session_factory
 
     _die_with_parent(parent_pid)
+    log.info("scoring kernels warmed in %.2f s", warm_kernels())
     settings = Settings(**settings_values)
     _child.update(settings=settings, factory=make_session_factory(make_engine(settings.database_url)),
                   cache=TruthCache(settings.truth_cache_size))
@@ -195,7 +196,20 @@ class EmbeddedWorker:
         except queue.Empty:
             return None
 
+    def _warm(self) -> None:
+        """The scorer ready before the first submission: the child started (it warms the compiled
+        kernels in its initializer), or the kernels warmed here in thread mode."""
+        try:
+            if self.settings.embedded_mode == "thread":
+                log.info("scoring kernels warmed in %.2f s", warm_kernels())
+            elif self._pool is None:
+                self._pool = self._new_pool()
+                self._child_pid = self._pool.submit(os.getpid).result()
+        except Exception:  # noqa: BLE001 - scoring still works, only its first call is slower
+            log.exception("warming the scorer failed")
+
     def _run(self) -> None:
+        self._warm()
         try:
             while not self._stop.is_set():
                 sid = self._next()

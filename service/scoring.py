@@ -8,6 +8,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from . import crud
@@ -69,6 +70,19 @@ def default_cache(settings: Settings) -> TruthCache:
     return _default_cache
 
 
+def warm_kernels() -> float:
+    """Compile or load the scorer's numba kernels (cached on disk after the first time) so that the first
+    submission is not slow; a no-op with ``PHYSREG_KERNELS=numpy``. Returns the seconds it took."""
+    from solver.fastscore import kernels_choice
+
+    t0 = time.perf_counter()
+    if kernels_choice() == "numba":
+        from solver.kernels import warm
+
+        warm()
+    return time.perf_counter() - t0
+
+
 def _diagnose(truth, field, path: Path, filename: str, declared, scores: dict) -> list:
     """Warnings from service.diagnostics (public cases only)."""
     from service.diagnostics import diagnose
@@ -108,9 +122,11 @@ def process_submission(submission_id: int, session_factory: sessionmaker[Session
     try:
         truth = cache.get(job.bundle)
         declared = Declared(job.convention, job.frame, job.units)
-        field = load_submission(job.path, job.filename, truth.grid, declared)
+        # float32 kept when no conversion is needed: the scorer reads it as is (no float64 copy).
+        field = load_submission(job.path, job.filename, truth.grid, declared, keep_float32=True)
         scores = score_field(truth, field, job.convention)
-        warnings = _diagnose(truth, field, job.path, job.filename, declared, scores) if job.public else []
+        warnings = (_diagnose(truth, np.asarray(field, np.float64), job.path, job.filename, declared, scores)
+                    if job.public else [])
         del field
     except Exception as exc:  # noqa: BLE001 - recorded on the submission, which stays visible
         if isinstance(exc, IngestError):

@@ -110,8 +110,10 @@ class LeaseSweeper:
 
 
 def run_celery(settings, concurrency: int | None = None) -> int:
+    from service.scoring import warm_kernels
     from service.tasks import app, enqueue_celery, runtime
 
+    log.info("scoring kernels warmed in %.2f s", warm_kernels())  # before the pool forks: children inherit them
     rt = runtime()
     cs, factory = rt.celery, rt.session_factory
     n = int(concurrency or cs.concurrency)

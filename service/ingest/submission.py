@@ -110,11 +110,16 @@ def check_raw(raw: RawField, grid: Grid, filename: str = "field") -> Grid:
     return src
 
 
-def canonicalize(raw: RawField, grid: Grid, declared: Declared, filename: str = "field") -> np.ndarray:
-    """Checked and converted: float64 (Z, Y, X, 3) mm LPS on ``grid``."""
+def canonicalize(raw: RawField, grid: Grid, declared: Declared, filename: str = "field",
+                 keep_float32: bool = False) -> np.ndarray:
+    """Checked and converted: float64 (Z, Y, X, 3) mm LPS on ``grid``. With ``keep_float32``, a
+    native float32 field that needs no conversion is returned as float32 (C order) instead of a
+    float64 copy: the same values, half the bytes (the compiled scorer reads either)."""
     src = check_raw(raw, grid, filename)
     if src is not grid:
         log.info("%s: upsampling a %s field onto the case grid %s", filename, src.size, grid.size)
+    elif keep_float32 and raw.values.dtype == np.dtype(np.float32) and (declared.units, declared.frame) == ("mm", "lps"):
+        return np.ascontiguousarray(raw.values)
     return to_canonical(raw.values, src, grid, declared.units, declared.frame)
 
 
@@ -129,9 +134,10 @@ def validate_submission(path: Path, filename: str, grid: Grid, declared: Declare
 
 
 def load_submission(path: Path, filename: str, grid: Grid, declared: Declared,
-                    max_bytes: int | None = None) -> np.ndarray:
+                    max_bytes: int | None = None, keep_float32: bool = False) -> np.ndarray:
     """Read, validate and convert one uploaded file. Raises IngestError.
 
-    ``max_bytes`` bounds the decoded array (default: 4x the float32 field bytes of ``grid``)."""
+    ``max_bytes`` bounds the decoded array (default: 4x the float32 field bytes of ``grid``);
+    ``keep_float32``: see :func:`canonicalize`."""
     limit = default_max_bytes(grid) if max_bytes is None else max_bytes
-    return canonicalize(read_field(Path(path), filename, limit), grid, declared, filename)
+    return canonicalize(read_field(Path(path), filename, limit), grid, declared, filename, keep_float32)
