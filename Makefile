@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 PHYSREG_DATA_DIR ?= ./data
 export PHYSREG_DATA_DIR
 
-.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability
+.PHONY: setup run test verify bench clean ci-reference ci-baseline table1 speed-accuracy stability fluid-speed reliability scoring-speed
 
 $(BIN)/physreg: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -53,3 +53,8 @@ reliability: setup
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# scoring speed: numpy path vs compiled kernels per 2.46 M-voxel upload, then 20 uploads/s for 60 s -> results/scoring_speed.json
+scoring-speed: setup
+	$(BIN)/python -m benchmarks.scoring_speed $(ARGS)
+	$(BIN)/python -m benchmarks.scoring_speed --sustained $(ARGS)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import logging
 import os
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -24,7 +25,8 @@ from .fields import check_field, norm
 log = logging.getLogger(__name__)
 
 CHOICES = ("numba", "numpy")
-MAX_REGIONS = 64  # bits of a region code
+MAX_REGIONS = 64  # regions one combo table takes
+PARALLEL_MIN_VOXELS = 500_000  # below this the kernels run on the calling thread: a fork-join costs more
 QUANTILES = (50.0, 95.0)
 
 
@@ -229,8 +231,27 @@ def _own_metrics(truth, field, convention: str) -> tuple[dict, dict, np.ndarray]
     return per, own, counts
 
 
+@contextmanager
+def _threads_for(n_voxels: int):
+    """One numba thread for small grids (no fork-join, whose wake-ups dominate on a busy machine)."""
+    import numba
+
+    before = numba.get_num_threads()
+    if n_voxels < PARALLEL_MIN_VOXELS and before > 1:
+        numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(before)
+
+
 def score_compiled(truth, field: np.ndarray, convention: str, rel_floor_mm: float, stats_fn) -> dict:
     """:func:`solver.scoring.score_field` with the compiled kernels (same result to rounding)."""
+    with _threads_for(truth.grid.n_voxels):
+        return _score_compiled(truth, field, convention, rel_floor_mm, stats_fn)
+
+
+def _score_compiled(truth, field: np.ndarray, convention: str, rel_floor_mm: float, stats_fn) -> dict:
     check_field(field, truth.grid, "submitted field")
     field = _field64(field)
     ref, ref_res = _ref_metrics(truth, field, convention, rel_floor_mm, stats_fn)
