@@ -118,3 +118,39 @@ def test_internal_error_fails_after_the_last_attempt(db, settings, case):
     process_submission(sid, db, settings, cache=TruthCache(1))
     sub = _status(db, sid)
     assert sub.status == "failed" and sub.error.startswith("internal error") and sub.finished_at is not None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_numpy_and_compiled_paths_store_the_same_scores(db, settings, case, monkeypatch, dtype):
+    rng = np.random.default_rng(3)
+    field = (truth_inverse(case) + rng.normal(0.0, 0.4, truth_inverse(case).shape)).astype(dtype)
+    stored = {}
+    for kernels in ("numpy", "numba"):
+        monkeypatch.setenv("PHYSREG_KERNELS", kernels)
+        sid = add_submission(db, settings, "affine-1", field, method=f"m-{kernels}")
+        process_submission(sid, db, settings, cache=TruthCache(1))
+        with db() as s:
+            stored[kernels] = crud.scores_of(s, sid)
+    a, b = stored["numpy"], stored["numba"]
+    assert a.keys() == b.keys() and "prostate" in a
+    for region in a:
+        for metric in a[region]:
+            for stat, v in a[region][metric].items():
+                w = b[region][metric][stat]
+                assert (v is None) == (w is None) and (v is None or w == pytest.approx(v, abs=1e-6)), (region, metric)
+
+
+def test_float32_upload_is_kept_float32_only_when_no_conversion_is_needed(tmp_path, case):
+    from service.ingest import Declared, load_submission
+    from solver.bundle import BundleReader
+
+    with BundleReader(case) as b:
+        grid = b.grid
+    f = np.random.default_rng(1).normal(size=grid.shape + (3,)).astype(np.float32)
+    np.save(tmp_path / "f.npy", f)
+    kept = load_submission(tmp_path / "f.npy", "f.npy", grid, Declared(), keep_float32=True)
+    assert kept.dtype == np.float32 and np.array_equal(kept, f)
+    full = load_submission(tmp_path / "f.npy", "f.npy", grid, Declared())
+    assert full.dtype == np.float64 and np.array_equal(full, f.astype(np.float64))
+    ras = load_submission(tmp_path / "f.npy", "f.npy", grid, Declared(frame="ras"), keep_float32=True)
+    assert ras.dtype == np.float64 and np.array_equal(ras[..., 0], -f[..., 0].astype(np.float64))
