@@ -223,6 +223,7 @@ def sustained(size, rate: float, duration_s: float, n_cases: int, tmp: Path, wor
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the speed (default), sustained or smoke benchmark; merge its part into ``--out``; return all parts."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/scoring_speed.json")
     p.add_argument("--size", type=_size, default=None, help="grid X x Y x Z (speed: 160x160x96; sustained: 48x36x44)")

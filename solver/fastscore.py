@@ -148,7 +148,7 @@ def _ref_layout(truth, stats_fn) -> dict:
     u = truth.forward
     um = norm(u.astype(np.float64, copy=False)).ravel()
     combo, member = combo_layout(masks)
-    return {"names": list(masks), "combo": combo, "member": member, "umag": um, "u": _field64(u),
+    return {"names": list(masks), "combo": combo, "member": member, "umag": um, "u": _native_field(u),
             "truth_disp": [stats_fn(um[m.ravel()]) for m in masks.values()],
             "um_mean": [float(um[m.ravel()].mean()) for m in masks.values()],
             "n_voxels": [float(m.sum()) for m in masks.values()]}
@@ -165,7 +165,8 @@ def _own_layout(truth, side: str) -> dict:
             "src": _labels_for_kernel(src) if ok else src, "own": _labels_for_kernel(own) if ok else own}
 
 
-def _field64(a: np.ndarray) -> np.ndarray:
+def _native_field(a: np.ndarray) -> np.ndarray:
+    """A field the kernels take as is (native float32/float64, C order), else a float64 copy."""
     return a if a.dtype in (np.float32, np.float64) and a.flags.c_contiguous else np.ascontiguousarray(a, np.float64)
 
 
@@ -180,7 +181,7 @@ def _ref_metrics(truth, field, convention: str, rel_floor_mm: float, stats_fn) -
     if convention == "inverse":
         K.compose_norm(ref["u"], field, inv, eps)
     else:
-        K.compose_norm(field, _field64(truth.inverse), inv, eps)
+        K.compose_norm(field, _native_field(truth.inverse), inv, eps)
     eps = eps.ravel()
     combo, member, um = ref["combo"], ref["member"], ref["umag"]
     C = member.shape[0]
@@ -253,7 +254,7 @@ def score_compiled(truth, field: np.ndarray, convention: str, rel_floor_mm: floa
 
 def _score_compiled(truth, field: np.ndarray, convention: str, rel_floor_mm: float, stats_fn) -> dict:
     check_field(field, truth.grid, "submitted field")
-    field = _field64(field)
+    field = _native_field(field)
     ref, ref_res = _ref_metrics(truth, field, convention, rel_floor_mm, stats_fn)
     per, own, counts = _own_metrics(truth, field, convention)
     name_to_id = {v: k for k, v in truth.labels_table.items()}
