@@ -41,7 +41,7 @@ def _lerp_axis(c, n):
         c = 0.0
     elif c > n - 1:
         c = n - 1.0
-    i0 = int(np.floor(c))
+    i0 = int(c)  # c >= 0 here: truncation is floor
     if i0 > n - 2:
         i0 = max(n - 2, 0)
     t = c - i0
@@ -54,13 +54,16 @@ def compose_norm(a, b, inv, out):
     """out[z, y, x] = |a(x) + b(x + a(x))| for fields a, b (Z, Y, X, 3) mm on one grid; ``inv`` is
     d index / d p (3, 3), index order (i, j, k). b is trilinear, clamped at the border."""
     nz, ny, nx = a.shape[0], a.shape[1], a.shape[2]
+    q00, q01, q02 = inv[0, 0], inv[0, 1], inv[0, 2]  # locals: not reloaded after every store to out
+    q10, q11, q12 = inv[1, 0], inv[1, 1], inv[1, 2]
+    q20, q21, q22 = inv[2, 0], inv[2, 1], inv[2, 2]
     for z in prange(nz):
         for y in range(ny):
             for x in range(nx):
-                d0, d1, d2 = a[z, y, x, 0], a[z, y, x, 1], a[z, y, x, 2]
-                ci = x + (inv[0, 0] * d0 + inv[0, 1] * d1 + inv[0, 2] * d2)
-                cj = y + (inv[1, 0] * d0 + inv[1, 1] * d1 + inv[1, 2] * d2)
-                ck = z + (inv[2, 0] * d0 + inv[2, 1] * d1 + inv[2, 2] * d2)
+                d0, d1, d2 = np.float64(a[z, y, x, 0]), np.float64(a[z, y, x, 1]), np.float64(a[z, y, x, 2])
+                ci = x + (q00 * d0 + q01 * d1 + q02 * d2)
+                cj = y + (q10 * d0 + q11 * d1 + q12 * d2)
+                ck = z + (q20 * d0 + q21 * d1 + q22 * d2)
                 k0, k1, tk = _lerp_axis(ck, nz)
                 j0, j1, tj = _lerp_axis(cj, ny)
                 i0, i1, ti = _lerp_axis(ci, nx)
@@ -72,7 +75,7 @@ def compose_norm(a, b, inv, out):
                          + w01 * (b[k0, j1, i0, c] * (1.0 - ti) + b[k0, j1, i1, c] * ti)
                          + w10 * (b[k1, j0, i0, c] * (1.0 - ti) + b[k1, j0, i1, c] * ti)
                          + w11 * (b[k1, j1, i0, c] * (1.0 - ti) + b[k1, j1, i1, c] * ti))
-                    r = a[z, y, x, c] + v
+                    r = np.float64(a[z, y, x, c]) + v
                     s += r * r
                 out[z, y, x] = np.sqrt(s)
     return out
