@@ -291,7 +291,6 @@ def warm() -> None:
     for fa in (f64, f64.astype(np.float32)):
         for fb in (f64, f64.astype(np.float32)):
             compose_norm(fa, fb, inv, out)
-        jacobian_det(fa, inv, out)
         jacobian_stats(fa, inv, combo, 2)
         for dt in (np.uint8, np.int32):
             lab = np.zeros((3, 4, 5), dt)
