@@ -9,7 +9,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 
 import numpy as np
-from sqlalchemy import delete, func, or_, select, update
+from sqlalchemy import delete, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from . import dedupe, names
@@ -266,13 +266,17 @@ def write_scores(session: Session, submission_id: int, scores: dict, metric_vers
     session.execute(delete(Score).where(Score.submission_id == submission_id))
     rows = [dict(region=region, metric=metric, **{k: _finite(stats.get(k)) for k in STAT_NAMES})
             for region, metrics in scores.items() for metric, stats in metrics.items() if metric != "n_voxels"]
-    session.add_all(Score(submission_id=submission_id, metric_version=version, **r) for r in rows)
+    # One executemany per table, not one ORM object per row: at pelvis-quick size the store was half the
+    # time of a submission (benchmarks/scoring_speed.py).
+    if rows:
+        session.execute(insert(Score), [dict(submission_id=submission_id, metric_version=version, **r) for r in rows])
     where = (LatestScore.method_id == sub.method_id, LatestScore.case_id == sub.case_id)
     current = session.scalar(select(func.max(LatestScore.submission_id)).where(*where))
     if current is None or current <= submission_id:
         session.execute(delete(LatestScore).where(*where))
-        session.add_all(LatestScore(method_id=sub.method_id, case_id=sub.case_id, submission_id=submission_id, **r)
-                        for r in rows)
+        if rows:
+            session.execute(insert(LatestScore), [dict(method_id=sub.method_id, case_id=sub.case_id,
+                                                       submission_id=submission_id, **r) for r in rows])
     session.flush()
     return len(rows)
 
