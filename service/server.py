@@ -7,6 +7,8 @@ import threading
 import time
 from pathlib import Path
 
+from solver.suites import build_suite_command
+
 from .config import Settings
 from .db import make_engine, migrate
 from .orphans import remove_if_unused
@@ -33,12 +35,6 @@ def wait_for_database(url: str, timeout_s: float = 30.0) -> None:
 
 
 def build_demo(settings: Settings) -> None:
-    try:
-        from solver.suites import build_suite_command
-    except ImportError as exc:
-        raise SystemExit(f"no case under {settings.cases_dir} and the demo suite builder (solver.suites) is not "
-                         f"available ({exc}); run `physreg build-suite NAME`, `physreg admin import PATH`, "
-                         "or start with --no-demo") from exc
     log.info("no case registered: building the demo suite %s into %s", settings.demo_suite, settings.cases_dir)
     rc = build_suite_command(argparse.Namespace(name=settings.demo_suite, out=str(settings.cases_dir), force=False,
                                                 json=False, verbose=False))

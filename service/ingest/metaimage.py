@@ -124,7 +124,7 @@ def read_metaimage(path: Path, filename: str, max_bytes: int, fmt: str = "mha") 
         check_float(filename, dtype)
         spacing, origin, direction = _geometry(fields, ndims, filename)
         f.seek(start)
-        flat = _read_data(f, fields, n, dtype, path, start, filename)
+        flat = _read_data(f, fields, n, dtype, start, filename)
     values = flat.reshape(size[2], size[1], size[0], 3).astype(dtype.newbyteorder("="), copy=False)
     try:
         grid = grid_from_header(size, spacing, origin, direction.ravel())
@@ -134,7 +134,7 @@ def read_metaimage(path: Path, filename: str, max_bytes: int, fmt: str = "mha") 
     return RawField(values, grid, fmt)
 
 
-def _read_data(f, fields, n: int, dtype, path: Path, start: int, filename: str) -> np.ndarray:
+def _read_data(f, fields, n: int, dtype, start: int, filename: str) -> np.ndarray:
     if not _bool(fields.get("compresseddata", "False")):
         return read_exact(f, n, dtype, filename, WHAT)
     left = f.seek(0, 2) - start

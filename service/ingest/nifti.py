@@ -79,7 +79,7 @@ def _scaled(values: np.ndarray, hdr) -> np.ndarray:
     return values
 
 
-def _grid(hdr, block: bytes, sizeof: int, shape, gz: bool, filename: str):
+def _grid(hdr, block: bytes, sizeof: int, shape, filename: str):
     try:
         if sizeof == 540:
             return grid_from_ras_affine(hdr.get_best_affine(), shape[:3])
@@ -113,7 +113,7 @@ def read_nifti(path: Path, filename: str, max_bytes: int) -> RawField:
     # NIfTI data is Fortran-ordered (x fastest): as C order the shape is reversed.
     arr = flat.reshape(shape[::-1])
     values = _scaled(np.moveaxis(arr[:, 0] if layout == "vector5d" else arr, 0, -1), hdr)  # (Z, Y, X, 3)
-    grid = _grid(hdr, block, sizeof, shape, gz, filename)
+    grid = _grid(hdr, block, sizeof, shape, filename)
     if grid.shape != values.shape[:3]:
         raise corrupt(filename, "NIfTI", f"ITK reads size {grid.size}, header dims {tuple(shape)}")
     return RawField(values, grid, "nifti")

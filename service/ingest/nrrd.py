@@ -64,7 +64,7 @@ def _vectors(value: str, filename: str) -> list[np.ndarray | None]:
     return out
 
 
-def _range_axis(fields, dirs, ndim: int, filename: str) -> int:
+def _range_axis(fields, dirs, ndim: int) -> int:
     if dirs is not None:
         nones = [i for i, d in enumerate(dirs) if d is None]
         if len(nones) == 1:
@@ -83,7 +83,7 @@ def _geometry(fields, sizes, filename: str):
     dirs = _vectors(fields["spacedirections"], filename) if "spacedirections" in fields else None
     if dirs is not None and len(dirs) != ndim:
         raise corrupt(filename, WHAT, f"space directions has {len(dirs)} entries for dimension {ndim}")
-    r = _range_axis(fields, dirs, ndim, filename)
+    r = _range_axis(fields, dirs, ndim)
     spatial = [a for a in range(ndim) if a != r]
     if dirs is not None:
         space = _SPACES.get(norm_key(fields.get("space", "lps")))

@@ -123,7 +123,7 @@ def canonicalize(raw: RawField, grid: Grid, declared: Declared, filename: str = 
     return to_canonical(raw.values, src, grid, declared.units, declared.frame)
 
 
-def validate_submission(path: Path, filename: str, grid: Grid, declared: Declared,
+def validate_submission(path: Path, filename: str, grid: Grid,
                         max_bytes: int | None = None) -> RawField:
     """All the checks of :func:`load_submission` without building the float64 canonical copy:
     what an upload route needs before it queues."""

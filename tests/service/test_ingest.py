@@ -433,8 +433,8 @@ def test_validate_submission_checks_like_load_submission(tmp_path):
     np.save(tmp_path / "short.npy", FIELD[:-2])
     np.save(tmp_path / "ok.npy", FIELD.astype(np.float32))
     for name, code in (("nan.npy", "non_finite"), ("short.npy", "wrong_grid")):
-        a = raises(code, validate_submission, tmp_path / name, name, GRID, LPS)
+        a = raises(code, validate_submission, tmp_path / name, name, GRID)
         b = raises(code, load_submission, tmp_path / name, name, GRID, LPS)
         assert a.message == b.message
-    raw = validate_submission(tmp_path / "ok.npy", "ok.npy", GRID, LPS)
+    raw = validate_submission(tmp_path / "ok.npy", "ok.npy", GRID)
     assert raw.values.dtype == np.float32 and raw.values.shape == GRID.shape + (3,)

@@ -75,7 +75,7 @@ def _parse_form(fields: dict[str, str]) -> _Form:
     return _Form(method, declared, runtime)
 
 
-def _limit(factory, settings: Settings, case_id: str, team_id: int):
+def _limit(factory, settings: Settings, case_id: str):
     with factory() as s:
         case = get_case_or_404(s, case_id)
         check_backlog(s, settings)  # 429 before the body is read
@@ -104,7 +104,7 @@ def _accept(factory, settings: Settings, team, case_id: str, up: ReceivedUpload)
         _check_limit(settings.team_submissions_per_day, crud.team_submissions_today(s, team.id, case.suite_id),
                      f"team {team.name!r}", case.suite.name)
     # Heavy part outside any DB session: the scorer's own checks, without its float64 copy.
-    validate_submission(up.path, up.filename, grid, form.declared)
+    validate_submission(up.path, up.filename, grid)
     with writing(factory()) as s:
         case = get_case_or_404(s, case_id)
         try:
@@ -155,7 +155,7 @@ def _grid(d: dict):
              openapi_extra=UPLOAD_FORM, summary="Upload a recovered displacement field for scoring")
 async def create_submission(case_id: CaseIdPath, request: Request, team: CurrentTeam, factory: SessionFactoryDep,
                             settings: SettingsDep):
-    case_pk, limit = await run_in_threadpool(_limit, factory, settings, case_id, team.id)
+    case_pk, limit = await run_in_threadpool(_limit, factory, settings, case_id)
     declared_len = request.headers.get("content-length")
     if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:
         raise IngestError("too_large", f"upload of {int(declared_len) / 2**20:.1f} MiB exceeds the limit of "
