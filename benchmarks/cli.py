@@ -90,6 +90,7 @@ def _token(args, cmd: str) -> str | None:
 
 
 def submit_command(args) -> int:
+    """``physreg submit``: upload a field and print its scores; returns the exit code."""
     import httpx
 
     from .client import Client, SubmitError, format_scores
@@ -121,6 +122,7 @@ def submit_command(args) -> int:
 
 
 def validate_command(args) -> int:
+    """``physreg validate``: dry-run an upload against a case; returns the exit code."""
     import httpx
 
     from .client import Client, SubmitError, format_validation
@@ -142,6 +144,7 @@ def validate_command(args) -> int:
 
 
 def run_reference_command(args) -> int:
+    """``physreg run-reference``: run a reference method on cases and submit the fields; returns the exit code."""
     import httpx
 
     from .client import Client, SubmitError
@@ -173,6 +176,7 @@ def run_reference_command(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv`` and run one of the participant commands; returns the exit code."""
     p = argparse.ArgumentParser(prog="physreg")
     register(p.add_subparsers(dest="command", required=True))
     args = p.parse_args(argv)

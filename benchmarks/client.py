@@ -35,6 +35,7 @@ class SubmitError(RuntimeError):
 
 
 def default_cache() -> Path:
+    """Folder for downloaded cases: ``$PHYSREG_CACHE`` or ``~/.cache/physreg``."""
     return Path(os.environ.get("PHYSREG_CACHE") or Path.home() / ".cache" / "physreg")
 
 
@@ -45,6 +46,7 @@ class _ProgressReader:
         self.fh, self.bar = fh, bar
 
     def read(self, n: int = -1) -> bytes:
+        """Read up to ``n`` bytes and advance the progress bar."""
         b = self.fh.read(n)
         self.bar.update(len(b))
         return b
@@ -82,6 +84,7 @@ class Client:
         return r.json()
 
     def get(self, path: str, **params) -> dict | list:
+        """GET an API path with query parameters; the decoded JSON, or SubmitError."""
         with self._http() as http:
             return self._check(http.get(path, params=params or None))
 
@@ -91,9 +94,11 @@ class Client:
         return self.get(f"/api/v1/suites/{name}")
 
     def case(self, case_id: str) -> dict:
+        """One case's public record."""
         return self.get(f"/api/v1/cases/{case_id}")
 
     def leaderboard(self, suite: str, **params) -> dict:
+        """The leaderboard of a suite (query parameters as the API takes them)."""
         return self.get("/api/v1/leaderboard", suite=suite, **params)
 
     def download_case(self, case_id: str, cache: Path | None = None, names=IMAGES) -> dict[str, Path]:
@@ -174,6 +179,7 @@ class Client:
         return f"{self.url.rstrip('/')}/submissions/{submission_id}"
 
     def submission(self, submission_id: int) -> dict:
+        """One submission with its status and scores."""
         return self.get(f"/api/v1/submissions/{submission_id}")
 
     def wait(self, submission_id: int, timeout_s: float = 600.0, interval_s: float = 0.5) -> dict:

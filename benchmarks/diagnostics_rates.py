@@ -139,6 +139,7 @@ def summarize(records: list[dict]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the diagnostics rates benchmark and write its results file; returns the exit code."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data-dir", default=os.environ.get("PHYSREG_DATA_DIR", "data"), help="holds cases/<suite>/")
     p.add_argument("--suite", default="pelvis-quick")

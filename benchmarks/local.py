@@ -29,6 +29,7 @@ class LocalCase:
 
     @classmethod
     def open(cls, path: str | os.PathLike) -> "LocalCase":
+        """Read a case bundle: its images as float32 SimpleITK images, its scene and its truth."""
         with BundleReader(path) as b:
             grid = b.grid
             ref = grid.to_sitk(b.array("reference/image").astype(np.float32))

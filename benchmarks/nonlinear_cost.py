@@ -156,6 +156,8 @@ def assembly_speed(nh, u, lam, mu, repeats: int = 5) -> dict:
 
 
 def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: bool = False) -> dict:
+    """Cost of the neo-Hookean solve against the linear one on a case: solve stage, and the whole case unless
+    ``stage_only``."""
     from solver.anatomy import build_anatomy
     from solver.suites import suite_scenes
 
@@ -171,6 +173,7 @@ def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: b
 
 
 def main(argv=None) -> dict:
+    """Run :func:`run` from the command line and write its results file; returns the results."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="pelvis-quick-c00-ladder-x4")
     ap.add_argument("--fine-voxels", type=float, default=None)

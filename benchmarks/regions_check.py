@@ -57,6 +57,7 @@ def demons_inverse_field(reference: np.ndarray, deformed: np.ndarray, grid, iter
 
 
 def check_case(path: Path, iterations: int = 100, sigma_mm: float | None = None) -> CaseResult:
+    """Score the zero field and Demons on one bundle: mean ε_abs (mm) per region."""
     from solver.bundle import BundleReader
     from solver.scoring import CaseTruth, score_field
 
@@ -93,6 +94,7 @@ def correlations(paths: list[Path]) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Check the regions of a suite's cases and write the results file; returns the results."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", required=True, help="the cases folder (DATA_DIR/cases)")
     ap.add_argument("--suite", default="pelvis-quick")

@@ -60,6 +60,7 @@ QUICK = Config(child_kills=2, api_kills=1, upload_kills=1, worker_kills=1, load_
 
 
 def machine() -> dict:
+    """Host, CPU, cores, RAM (GB), OS, Python, commit and load average, for the report."""
     import psutil
 
     cpu = ""
@@ -85,6 +86,8 @@ def _case(tmp: Path, size, case_id: str, suite: str):
 
 
 def run_faults(tmp: Path, cfg: Config) -> list[dict]:
+    """Run the fault-injection scenarios (kills, cut uploads, backlog, broker down) against lab servers; one result
+    dict each."""
     bundle, inv = _case(tmp, FAULT_CASE, "rel-fault", "rel-fault")
 
     def lab(**env):
@@ -111,6 +114,7 @@ def run_faults(tmp: Path, cfg: Config) -> list[dict]:
 
 
 def run_load(tmp: Path, cfg: Config) -> dict:
+    """Run the mixed load on a fresh and a grown database; one result dict per phase."""
     bundle, inv = _case(tmp, LOAD_CASE, "rel-load", "rel-load")
     lab = faults.Lab.make(tmp, bundle, "rel-load", "rel-load", inv)
     res = {}
@@ -159,6 +163,7 @@ def hidden_policy_anchor() -> tuple[str, str] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the reliability suite and write RELIABILITY.md and its JSON; returns the exit code."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="RELIABILITY.md")
     p.add_argument("--quick", action="store_true", help="fewer faults and a short load (a smoke run)")

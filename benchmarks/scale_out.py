@@ -12,8 +12,7 @@
     claim refuses any duplicate ("not claimable" in the log, counted).
 (c) ``build-suite --distributed`` of ``--suite`` (its first ``--cases`` cases) with 1 build worker,
     then 2 (``physreg build-worker``), the same hidden secret both times; wall time and ratio.
-    ``--suite tiny`` is a 1-anatomy 4 mm suite for smoke runs. pelvis-quick takes about 11 min
-    with one process on an idle machine.
+    ``--suite tiny`` is a 1-anatomy 4 mm suite for smoke runs; the build times are in the results file.
 
 Each scoring phase uses a fresh PostgreSQL database (dropped afterwards) and its own queue and
 Redis key prefix (deleted afterwards). Every figure carries the load average (``os.getloadavg``)
@@ -83,6 +82,7 @@ class PgDatabase:
         self._exec(f'DROP DATABASE IF EXISTS "{self.name}" WITH (FORCE)')
 
     def rows(self, sql: str) -> list[tuple]:
+        """Run one SQL query and return its rows."""
         import psycopg
 
         with psycopg.connect(self.url.replace("+psycopg", ""), connect_timeout=5) as c:
@@ -229,6 +229,7 @@ def _tiny_suite() -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
+    """Run the scale-out benchmark and write its results file; returns the results."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--submissions", type=int, default=120, help="uploads per scoring phase (a: at least 100)")
     p.add_argument("--size", default="48x36x44", help="grid of the scored case, XxYxZ (pelvis-quick's)")

@@ -1,5 +1,5 @@
 """Synthetic cases for the service benchmarks and fault tests: an analytic affine truth whose inverse
-is exact, on a grid of any size, with a few labelled organs. No FEM solve: the set-up takes seconds."""
+is exact, on a grid of any size, with a few labelled organs. No FEM solve, so the set-up is cheap."""
 from __future__ import annotations
 
 import numpy as np

@@ -26,6 +26,7 @@ def database_label(url: str) -> str:
 
 
 def admin_command(args, settings: Settings | None = None) -> int:
+    """Run one ``physreg admin`` subcommand, after bringing a lagging schema up to date; returns the exit code."""
     settings = settings or Settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     note = ensure_schema(settings.database_url)

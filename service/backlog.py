@@ -1,7 +1,7 @@
 """The scoring backlog limit: uploads are refused with 429 while too much work is waiting.
 
-Scoring is slower than accepting (one embedded scorer does a few submissions per second, the API
-accepts tens), so without a limit the backlog, and the wait for a score, grows without bound.
+Scoring is slower than accepting (``benchmarks.scoring_speed`` measures both), so without a limit the
+backlog, and the wait for a score, grows without bound.
 """
 from __future__ import annotations
 

@@ -108,9 +108,11 @@ class LocalStore(BlobStore):
         return self.root / check_key(key)
 
     def uri(self, key: str) -> str:
+        """The ``file://`` URI of a key."""
         return "file://" + quote(self._path(key).as_posix())
 
     def key_of(self, ref: str | os.PathLike) -> str:
+        """The key of a ``file://`` URI or a path under the store's root."""
         s = os.fspath(ref)
         if s.startswith("file://"):
             s = unquote(urlsplit(s).path)
@@ -126,6 +128,7 @@ class LocalStore(BlobStore):
     def local_path(self, ref: str | os.PathLike) -> Path:
         # An absolute path outside the root is a bundle imported in place (`physreg admin import PATH`):
         # it stays where it is, which only a local store can serve.
+        """A local filesystem path for a key, URI or path."""
         s = os.fspath(ref)
         if s.startswith("file://") or Path(s).is_absolute():
             try:
@@ -135,9 +138,11 @@ class LocalStore(BlobStore):
         return self._path(s)
 
     def open_read(self, key: str) -> BinaryIO:
+        """Open a blob for binary reading."""
         return open(self._path(key), "rb")
 
     def write_atomic(self, key: str, data: bytes | BinaryIO | os.PathLike) -> BlobInfo:
+        """Write bytes, a stream or a file to a key atomically (temporary file, then rename)."""
         dst = self._path(key)
         dst.parent.mkdir(parents=True, exist_ok=True)
         tmp = dst.with_name(f".{dst.name}{PART_MARK}{uuid.uuid4().hex[:12]}")
@@ -162,13 +167,16 @@ class LocalStore(BlobStore):
         return self.stat(key)
 
     def exists(self, key: str) -> bool:
+        """Whether a blob exists under this key."""
         return self._path(key).is_file()
 
     def stat(self, key: str) -> BlobInfo:
+        """Size (bytes) and modification time (ns) of a blob."""
         st = self._path(key).stat()
         return BlobInfo(key, st.st_size, st.st_mtime_ns)
 
     def delete(self, key: str) -> bool:
+        """Delete a blob; False if it did not exist."""
         try:
             self._path(key).unlink()
             return True
@@ -176,6 +184,7 @@ class LocalStore(BlobStore):
             return False
 
     def list(self, prefix: str = "") -> list[BlobInfo]:
+        """Blobs whose key starts with ``prefix``, without following symlinked folders."""
         folder = prefix.rsplit("/", 1)[0] if "/" in prefix else ""
         top = self._path(folder) if folder else self.root
         out = []

@@ -92,6 +92,7 @@ class BoardCache:
             return bool(self._refreshing)
 
     def end_refresh(self, key) -> None:
+        """Mark the background refresh of ``key`` as finished."""
         with self._lock:
             self._refreshing.discard(key)
 

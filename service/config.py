@@ -63,18 +63,22 @@ class Settings(BaseSettings):
     # -- derived paths -------------------------------------------------------
     @property
     def cases_dir(self) -> Path:
+        """Folder of the case bundles (``data_dir/cases``)."""
         return self.data_dir / "cases"
 
     @property
     def uploads_dir(self) -> Path:
+        """Folder of the stored uploads (``data_dir/uploads``)."""
         return self.data_dir / "uploads"
 
     @property
     def exports_dir(self) -> Path:
+        """Folder of the exported case files (``data_dir/exports``)."""
         return self.data_dir / "exports"
 
     @property
     def embedded(self) -> bool:
+        """True when scoring runs in-process (no broker URL set)."""
         return not self.broker_url
 
     def upload_limit_bytes(self, largest_case_voxels: int | None) -> int:

@@ -24,6 +24,7 @@ TOKEN_PREFIX = "prb"
 
 # -- teams and tokens ----------------------------------------------------------
 def hash_secret(secret: str) -> str:
+    """SHA-256 hex digest of a token, as stored."""
     return hashlib.sha256(secret.encode()).hexdigest()
 
 
@@ -72,15 +73,18 @@ def create_method(session: Session, team: Team, name: str, **fields) -> Method:
 
 
 def get_or_create_method(session: Session, team: Team, name: str) -> Method:
+    """The team's method of this name, created if absent."""
     return get_method(session, team, name) or create_method(session, team, name)
 
 
 # -- suites and cases ------------------------------------------------------------
 def get_case(session: Session, case_id: str) -> Case | None:
+    """The case with this case id, or None."""
     return session.scalar(select(Case).where(Case.case_id == case_id))
 
 
 def get_suite(session: Session, name: str) -> Suite | None:
+    """The suite with this name, or None."""
     return session.scalar(select(Suite).where(Suite.name == name))
 
 
@@ -101,6 +105,7 @@ def suite_generation(session: Session, name: str) -> int | None:
 
 
 def largest_case_voxels(session: Session) -> int | None:
+    """Voxel count of the largest registered case, or None with no case."""
     return session.scalar(select(func.max(Case.n_voxels)))
 
 
@@ -153,6 +158,7 @@ def register_bundle(session: Session, path: str | Path) -> Case:
 
 
 def bundle_paths(root: str | Path) -> list[Path]:
+    """The ``.h5`` bundles under a folder (sorted), or the file itself."""
     root = Path(root)
     if root.is_file():
         return [root]
@@ -193,6 +199,7 @@ def reserve_hidden_slot(session: Session, method: Method, case: Case, sha256: st
 
 
 def submissions_today(session: Session, method_id: int, suite_id: int, now: datetime | None = None) -> int:
+    """Submissions of a method to a suite since 00:00 UTC today."""
     now = now or utcnow()
     day = now.replace(hour=0, minute=0, second=0, microsecond=0)
     return session.scalar(
@@ -289,6 +296,7 @@ def _finite(v):
 
 
 def scores_of(session: Session, submission_id: int) -> dict:
+    """Scores of a submission as ``{region: {metric: {stat: value}}}``."""
     out: dict = {}
     for s in session.scalars(select(Score).where(Score.submission_id == submission_id)):
         out.setdefault(s.region, {})[s.metric] = {k: getattr(s, k) for k in ("mean", "std", "median", "p95", "max")

@@ -26,6 +26,7 @@ def writing(session: Session) -> Session:
 
 
 def make_engine(url: str, **kwargs) -> Engine:
+    """A SQLAlchemy engine for ``url`` (SQLite: folder created, foreign keys and WAL on)."""
     u = make_url(url)
     if u.get_backend_name() == "sqlite":
         if u.database and u.database != ":memory:":
@@ -56,6 +57,7 @@ def make_engine(url: str, **kwargs) -> Engine:
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
+    """A session factory whose objects stay readable after commit."""
     return sessionmaker(bind=engine, expire_on_commit=False)
 
 
@@ -69,6 +71,7 @@ def migrations_root() -> Path:
 
 
 def alembic_config(url: str):
+    """The alembic configuration of this package's migrations, pointed at ``url``."""
     from alembic.config import Config
 
     root = migrations_root()

@@ -73,6 +73,7 @@ def superseded_by(session: Session, sub: Submission) -> int | None:
 
 
 def same_declaration(sub: Submission, declared) -> bool:
+    """Whether a submission was declared with the same convention, frame and units."""
     return (sub.convention, sub.frame, sub.units) == (declared.convention, declared.frame, declared.units)
 
 

@@ -150,6 +150,7 @@ class _Compare:
         self.u = u[mask]
 
     def eps(self, f: np.ndarray, convention: str) -> float:
+        """Mean error magnitude (mm) of field ``f`` (Z, Y, X, 3) against the truth over the mask, in ``convention``."""
         g = self.truth.grid
         if convention == "inverse":
             a, b = self.u, f

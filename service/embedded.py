@@ -99,6 +99,7 @@ class EmbeddedWorker:
         self._thread = threading.Thread(target=self._run, name="physreg-embedded-worker", daemon=True)
 
     def submit(self, submission_id: int) -> None:
+        """Queue a submission for scoring (a duplicate id already pending is ignored)."""
         with self._lock:
             if submission_id in self._pending:
                 return
@@ -122,11 +123,13 @@ class EmbeddedWorker:
             log.exception("sweep for queued submissions failed")
 
     def start(self) -> None:
+        """Sweep stale leases, then start the scoring thread."""
         self._safe_sweep()
         self._thread.start()
         log.info("embedded scoring worker started (%s mode)", self.settings.embedded_mode)
 
     def stop(self, timeout: float = 30.0) -> None:
+        """Stop the scoring thread, waiting up to ``timeout`` seconds."""
         self._stop.set()
         self._q.put(None)
         self._thread.join(timeout)

@@ -26,10 +26,12 @@ _lock = threading.Lock()
 
 
 def truth_visible(case: Case) -> bool:
+    """Whether a case's truth may be shown: the case and its suite are both public."""
     return case.visibility == "public" and case.suite.visibility == "public"
 
 
 def servable_files(case: Case) -> tuple[str, ...]:
+    """Names of the case files that may be downloaded."""
     return PUBLIC_FILES + (tuple(TRUTH_FILES) if truth_visible(case) else ())
 
 

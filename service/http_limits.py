@@ -113,14 +113,17 @@ def _protocol_class():
         def on_message_complete(self) -> None:
             # The next request on this connection starts a new head. (Not in on_message_begin: the
             # parser calls it while parsing the very chunk that data_received has just counted.)
+            """Reset the head counter for the next request on the connection."""
             super().on_message_complete()
             self._in_head, self._head_bytes, self._tail = True, 0, b""
 
         def on_headers_complete(self) -> None:
+            """Stop counting head bytes: the body follows."""
             self._in_head = False
             super().on_headers_complete()
 
         def data_received(self, data: bytes) -> None:
+            """Count head bytes and reject an oversized request head before parsing it."""
             if self._in_head:
                 # Count the head only: the chunk that ends it ("\r\n\r\n", possibly split across two
                 # reads) usually carries the start of the body too, which is the upload's business.

@@ -64,6 +64,7 @@ def parse_metric(metric: str, stat: str) -> tuple[str, str]:
 
 
 def fmt(mean: float | None, std: float | None) -> str:
+    """A mean ± std as a short string (scientific notation below 0.01), "n/a" for None."""
     if mean is None:
         return "n/a"
     big = mean == 0 or abs(mean) >= 0.01  # else sub-resolution values, e.g. the perfect row
@@ -82,6 +83,7 @@ def _agg(values: list[float]) -> tuple[float | None, float | None]:
 
 
 def suite_case_count(session: Session, suite_id: int) -> int:
+    """Number of cases in a suite."""
     return session.scalar(select(func.count(Case.id)).where(Case.suite_id == suite_id)) or 0
 
 

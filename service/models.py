@@ -59,6 +59,7 @@ class Suite(Base):
 
     @property
     def per_case_scores_visible(self) -> bool:
+        """Whether per-case scores may be shown: the suite is public or released."""
         return self.visibility == "public" or self.released
 
 
@@ -92,6 +93,7 @@ class Case(Base):
 
     @property
     def truth_self_score(self) -> dict:
+        """Scores of the truth against itself, from the case's stats ({} if absent)."""
         return (self.stats or {}).get("truth_self_score") or {}
 
 

@@ -31,6 +31,7 @@ class ContextFilter(logging.Filter):
     """Adds ``request_id`` and ``submission_id`` (or None) to every record."""
 
     def filter(self, record: logging.LogRecord) -> bool:
+        """Attach the current request and submission ids to a log record."""
         record.request_id = request_id.get()
         record.submission_id = submission_id.get()
         return True
@@ -40,6 +41,7 @@ class JsonFormatter(logging.Formatter):
     """One JSON object per line: time (UTC ISO 8601), level, logger, message, ids, exception."""
 
     def format(self, record: logging.LogRecord) -> str:
+        """A log record as one JSON line (UTC time, level, logger, message, ids)."""
         out = {"time": datetime.fromtimestamp(record.created, timezone.utc).isoformat(timespec="milliseconds"),
                "level": record.levelname, "logger": record.name, "message": record.getMessage(),
                "request_id": getattr(record, "request_id", None),
@@ -100,6 +102,7 @@ class DatabaseCollector:
         self.factory = session_factory
 
     def collect(self):
+        """Gauges of submissions by status, queue depth and cases by suite, and a histogram of scoring durations (s)."""
         from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
         from sqlalchemy import func, select
 

@@ -50,6 +50,7 @@ class Depth:
     failing: int               # entries whose last publish failed
 
     def as_dict(self) -> dict:
+        """The depth as a JSON-ready dict."""
         return {"pending": self.pending, "oldest_age_s": self.oldest_age_s, "failing": self.failing}
 
 
@@ -71,6 +72,7 @@ class DispatchResult:
 
     @property
     def handled(self) -> int:
+        """Number of outbox rows sent or dropped."""
         return len(self.sent) + len(self.dropped)
 
 
@@ -184,11 +186,13 @@ class Dispatcher:
                 log.exception("outbox dispatch failed; retrying in %.1f s", self.interval_s)
 
     def start(self) -> "Dispatcher":
+        """Start the dispatch thread; returns self."""
         self._thread = threading.Thread(target=self._run, name="physreg-outbox", daemon=True)
         self._thread.start()
         return self
 
     def stop(self, timeout: float = 10.0) -> None:
+        """Stop the dispatch thread, waiting up to ``timeout`` seconds."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
@@ -202,6 +206,7 @@ class OutboxCollector:
         self.factory = factory
 
     def collect(self):
+        """Gauges of the outbox depth: pending rows, oldest age (s), failing rows."""
         from prometheus_client.core import GaugeMetricFamily
 
         with self.factory() as s:

@@ -26,7 +26,8 @@ BREAKER_S = 2.0  # after a failed publish, skip publishing this long (the sweep 
 
 
 class LocalWorker(Protocol):
-    def submit(self, submission_id: int) -> None: ...
+    def submit(self, submission_id: int) -> None:
+        """Queue a submission id for scoring."""
 
 
 _local: LocalWorker | None = None

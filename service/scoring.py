@@ -30,6 +30,7 @@ class TruthCache:
         self._lock = threading.Lock()
 
     def get(self, path: str | Path):
+        """The :class:`CaseTruth` of a bundle, read once per file version and kept (LRU)."""
         from solver.bundle import BundleReader
         from solver.scoring import CaseTruth
 
@@ -55,16 +56,19 @@ _generation_lock = threading.Lock()
 
 
 def scores_generation() -> int:
+    """A counter bumped whenever scores change (the leaderboard cache keys on it)."""
     return _generation
 
 
 def bump_generation() -> None:
+    """Increment the scores generation, invalidating cached boards."""
     global _generation
     with _generation_lock:
         _generation += 1
 
 
 def default_cache(settings: Settings) -> TruthCache:
+    """The process-wide truth cache, rebuilt if its configured size changed."""
     global _default_cache
     if _default_cache is None or _default_cache.size != settings.truth_cache_size:
         _default_cache = TruthCache(settings.truth_cache_size)

@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 
 
 def wait_for_database(url: str, timeout_s: float = 30.0) -> None:
+    """Wait until the database answers ``SELECT 1``; RuntimeError after ``timeout_s`` seconds."""
     engine = make_engine(url)
     t_end = time.monotonic() + timeout_s
     try:
@@ -35,6 +36,7 @@ def wait_for_database(url: str, timeout_s: float = 30.0) -> None:
 
 
 def build_demo(settings: Settings) -> None:
+    """Build the demo suite into the cases folder; SystemExit if the build fails."""
     log.info("no case registered: building the demo suite %s into %s", settings.demo_suite, settings.cases_dir)
     rc = build_suite_command(argparse.Namespace(name=settings.demo_suite, out=str(settings.cases_dir), force=False,
                                                 json=False, verbose=False))
@@ -96,6 +98,7 @@ def prepare(settings: Settings, demo: bool = True) -> list[str]:
 
 
 def serve_command(args) -> int:
+    """``physreg serve``: migrate, register cases (or build the demo), run uvicorn; returns the exit code."""
     import uvicorn
 
     from .app import create_app

@@ -81,6 +81,7 @@ class ReceivedUpload:
             self.lock_fd = None
 
     def discard(self) -> None:
+        """Delete the received file (no error if already gone)."""
         try:
             self.path.unlink()
         except FileNotFoundError:
@@ -121,12 +122,14 @@ class _Receiver:
         self._head_bytes = 0
 
     def callbacks(self) -> dict:
+        """The multipart parser callbacks bound to this receiver."""
         return {"on_part_begin": self.on_part_begin, "on_part_data": self.on_part_data,
                 "on_part_end": self.on_part_end, "on_header_field": self.on_header_field,
                 "on_header_value": self.on_header_value, "on_header_end": self.on_header_end,
                 "on_headers_finished": self.on_headers_finished}
 
     def on_part_begin(self) -> None:
+        """Count a form part; IngestError beyond the part limit."""
         self._parts += 1
         if self._parts > MAX_PARTS:
             raise IngestError("too_many_parts", f"the form has more than {MAX_PARTS} parts",
@@ -140,14 +143,17 @@ class _Receiver:
                               "let curl or httpx build the form")
 
     def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        """Accumulate a part header's name (bounded)."""
         self._grow_head(end - start)
         self._hdr_field += data[start:end]
 
     def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        """Accumulate a part header's value (bounded)."""
         self._grow_head(end - start)
         self._hdr_value += data[start:end]
 
     def on_header_end(self) -> None:
+        """Store one part header; reject a part with too many headers."""
         if len(self._headers) >= MAX_PART_HEADERS:
             raise IngestError("bad_multipart", "a form part has too many headers", "let curl or httpx build the form")
         self._headers[bytes(self._hdr_field).lower()] = bytes(self._hdr_value)
@@ -155,6 +161,7 @@ class _Receiver:
         self._hdr_value.clear()
 
     def on_headers_finished(self) -> None:
+        """Start a part: open the upload file for the ``field`` part, else start a form field."""
         _, opts = parse_options_header(self._headers.get(b"content-disposition", b""))
         name = opts.get(b"name", b"").decode("utf-8", "replace")
         self._name = name
@@ -185,6 +192,7 @@ class _Receiver:
         self.upload = ReceivedUpload(path=path, filename=filename, format=fmt, size=0, sha256="", lock_fd=lock_fd)
 
     def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        """Append part bytes to the upload file (hashed) or the form field, enforcing the size limits."""
         if self._fh is not None:
             chunk = data[start:end]
             self.upload.size += len(chunk)
@@ -201,6 +209,7 @@ class _Receiver:
                 raise IngestError("field_too_large", f"form field {self._name[:100]!r} is too large", "")
 
     def on_part_end(self) -> None:
+        """Finish a part: close the upload file and record its SHA-256, or store the form field's value."""
         if self._fh is not None:
             fh, self._fh = self._fh, None
             try:
@@ -213,6 +222,7 @@ class _Receiver:
             self._buf = None
 
     def abort(self) -> None:
+        """Close and delete a partly written upload."""
         if self._fh is not None:
             try:
                 self._fh.close()

@@ -80,6 +80,8 @@ def retry_delay(retries: int, cs: CelerySettings, rng: random.Random | None = No
 
 
 def configure(app: Celery, settings, cs: CelerySettings) -> Celery:
+    """Apply the settings to a Celery app: late acks, prefetch 1, JSON only, a visibility timeout longer than the
+    lease."""
     vt = cs.visibility_timeout_s or max(3600.0, 2.0 * float(settings.lease_s))
     if vt <= settings.lease_s:
         log.warning("visibility timeout %.0f s is not longer than the scoring lease %.0f s", vt, settings.lease_s)
@@ -181,6 +183,7 @@ def expire_lease(session_factory, submission_id: int) -> None:
 
 @app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True, ignore_result=True)
 def score_submission(self, submission_id: int) -> None:
+    """Celery task: score one submission by id under a lease heartbeat (a duplicate delivery is a no-op)."""
     from service.heartbeat import Heartbeat
     from service.scoring import process_submission
 

@@ -58,6 +58,8 @@ class LeaseSweeper:
         return {i for i in ids if t - self._published.get(i, -1e18) >= every}
 
     def sweep(self, republish_all: bool = False) -> list[int]:
+        """Requeue expired leases and republish stale queued rows (all of them with ``republish_all``); returns the ids
+        published."""
         from sqlalchemy import select
 
         from service import crud
@@ -82,6 +84,7 @@ class LeaseSweeper:
         return ids
 
     def safe_sweep(self, republish_all: bool = False) -> bool:
+        """:meth:`sweep`, logging instead of raising; False if it failed."""
         try:
             self.sweep(republish_all)
             return True
@@ -121,17 +124,20 @@ class LeaseSweeper:
         return self.start()
 
     def start(self) -> "LeaseSweeper":
+        """Start the periodic sweep thread; returns self."""
         self._thread = threading.Thread(target=self._run, name="physreg-lease-sweeper", daemon=True)
         self._thread.start()
         return self
 
     def stop(self) -> None:
+        """Stop the sweep thread."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)
 
 
 def run_celery(settings, concurrency: int | None = None) -> int:
+    """Run a Celery scoring worker (kernels warmed before forking); returns the exit code."""
     from service.scoring import warm_kernels
     from service.tasks import app, enqueue_celery, runtime
 
@@ -184,6 +190,7 @@ def run_embedded(settings) -> int:
 
 
 def worker_command(args) -> int:
+    """``physreg worker``: a Celery worker with a broker, else the local queue; returns the exit code."""
     from service.config import Settings
 
     settings = Settings()

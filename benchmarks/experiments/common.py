@@ -96,6 +96,7 @@ def failure(rec: dict) -> str | None:
 
 
 def write_json(path: str | os.PathLike, obj) -> Path:
+    """Write ``obj`` as sorted, indented JSON (parents created); returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(obj, indent=1, sort_keys=True, default=str))

@@ -69,6 +69,8 @@ def leaderboard_points(url: str, suite: str) -> list[dict]:
 
 
 def plot(records: list[dict], board: list[dict], path: Path, title: str) -> None:
+    """Plot ε_abs (mm) against runtime (s) in the prostate and the domain, with the Pareto front and the board, into
+    ``path``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -110,6 +112,7 @@ def plot(records: list[dict], board: list[dict], path: Path, title: str) -> None
 
 
 def main(argv=None) -> int:
+    """Run the speed-accuracy sweep of the reference methods and write its JSON and figure; returns the exit code."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--suite", default="pelvis-quick")
     ap.add_argument("--case", action="append", default=None, help="case id(s); default <suite>-c00-exp1")

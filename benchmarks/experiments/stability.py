@@ -62,6 +62,7 @@ def limits(rows: list[dict]) -> dict:
 
 
 def plot(results: dict, path: Path) -> None:
+    """Plot prostate ε_abs / mean |u| against load scale and added noise (σ, HU), failures marked, into ``path``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -122,6 +123,7 @@ def finish(report: dict, out: Path) -> None:
 
 
 def main(argv=None) -> int:
+    """Run the load-ladder and noise stability experiment and write its results under ``--out``; returns the exit code."""
     from ..ci_reference import CI_METHODS
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--suite", default="pelvis-quick")

@@ -51,6 +51,7 @@ def _cell(v) -> str:
 
 
 def markdown(table: dict, meta: dict) -> str:
+    """Table 1 (ours beside the paper's) as Markdown."""
     head = "| | " + " | ".join(f"{e} {METHODS[m]}" for e in ("Exp 1", "Exp 2") for m in METHODS) + " |"
     sep = "|---" * 7 + "|"
     lines = [f"# Table 1 on {meta['suite']} anatomy 0 (ours) beside the paper\n", head, sep]
@@ -92,6 +93,7 @@ def findings(table: dict) -> list[dict]:
 
 
 def main(argv=None) -> int:
+    """Reproduce Table 1 (exp1, exp2 of anatomy 0) on a suite and write its JSON and Markdown; returns the exit code."""
     from ..ci_reference import CI_METHODS
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--suite", default="pelvis-v1", help="pelvis-v1 (the paper's 2 mm) or pelvis-quick (fast)")

@@ -13,7 +13,7 @@ This is the construction of Cahill's npReg (sine/cosine transforms instead of th
 FFT of Bro-Nielsen & Gramkow): no wrap-around across the box. Vectors are in the grid's
 index frame (component c along index axis c = x, y, z), lengths in mm. The public functions take
 (Z, Y, X, 3) fields; the ``*_cf`` ones take component-first (3, Z, Y, X) arrays, which the fluid
-iteration uses because per-component work on contiguous arrays is several times faster.
+iteration uses because per-component work on contiguous arrays is faster.
 """
 from __future__ import annotations
 

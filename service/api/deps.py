@@ -17,14 +17,17 @@ bearer = HTTPBearer(auto_error=False, description="API token from `physreg admin
 
 # async: FastAPI runs these inline instead of hopping to the thread pool for an attribute lookup.
 async def get_settings(request: Request) -> Settings:
+    """The app's :class:`Settings` (dependency)."""
     return request.app.state.settings
 
 
 async def get_session_factory(request: Request) -> sessionmaker[Session]:
+    """The app's session factory (dependency), for routes that open short sessions of their own."""
     return request.app.state.session_factory
 
 
 def get_db(request: Request) -> Iterator[Session]:
+    """One database session per request (dependency), closed after the response."""
     with request.app.state.session_factory() as session:
         yield session
 
@@ -49,6 +52,7 @@ def _unauthorized(message: str) -> ApiError:
 
 def get_current_team(factory: SessionFactoryDep,
                      cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> Team:
+    """The team whose bearer token the request carries; 401 if missing or unknown."""
     if cred is None or cred.scheme.lower() != "bearer" or not cred.credentials:
         raise _unauthorized("missing API token")
     with factory() as session:  # a short session of its own: closed before the endpoint runs
@@ -63,6 +67,7 @@ CurrentTeam = Annotated[Team, Depends(get_current_team)]
 
 def require_admin(settings: SettingsDep,
                   cred: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]) -> None:
+    """Check the admin bearer token (constant-time); 404 if admin routes are disabled, 401 if wrong."""
     if not settings.admin_token:
         raise ApiError(404, "not_found", "admin routes are disabled", "set PHYSREG_ADMIN_TOKEN, or use `physreg admin`")
     given = cred.credentials if cred is not None else ""

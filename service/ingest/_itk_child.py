@@ -37,6 +37,8 @@ def _info(sitk, path: str) -> dict:
 
 
 def main() -> int:
+    """Answer header-info requests from stdin with SimpleITK under an address-space limit (argv[1], bytes); returns the
+    exit code."""
     mem = int(sys.argv[1])
     resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
     import SimpleITK as sitk

@@ -13,6 +13,7 @@ class IngestError(ValueError):
         self.code, self.message, self.hint = code, message, hint
 
     def to_dict(self) -> dict:
+        """The error as the JSON body's ``{"code", "message", "hint"}``."""
         return {"code": self.code, "message": self.message, "hint": self.hint}
 
 

@@ -87,6 +87,7 @@ class _Inflate:
         self.pending = b""
 
     def readinto(self, view) -> int:
+        """Fill ``view`` with inflated bytes; returns the count (0 at the end of the stream)."""
         want = len(view)
         while not self.pending and not self.d.eof:
             n = READ_CHUNK if self.left is None else min(READ_CHUNK, self.left)

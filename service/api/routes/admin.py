@@ -28,6 +28,7 @@ def _create_team(session, settings, name: str) -> TeamCreated:
              summary="Create a team (JSON body {\"name\": ...}); its token is shown once",
              responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
 def create_team_from_body(body: TeamCreate, _: AdminDep, session: SessionDep, settings: SettingsDep):
+    """Create a team named in the JSON body; returns its token (shown once)."""
     return _create_team(session, settings, body.name)
 
 
@@ -35,11 +36,13 @@ def create_team_from_body(body: TeamCreate, _: AdminDep, session: SessionDep, se
              responses={409: {"model": ErrorResponse}, 422: {"model": ErrorResponse}})
 def create_team(name: Annotated[str, Path(min_length=1, max_length=100, examples=["mylab"])], _: AdminDep,
                 session: SessionDep, settings: SettingsDep):
+    """Create a team named in the path; returns its token (shown once)."""
     return _create_team(session, settings, name)
 
 
 @router.post("/suites/{suite}/release", response_model=SuitePublic, summary="Release (or hide) per-case scores")
 def release_suite(suite: SuitePath, body: SuiteRelease, _: AdminDep, session: SessionDep):
+    """Release (or withhold) a suite's per-case scores; 404 for an unknown suite."""
     writing(session)
     s = crud.get_suite(session, suite)
     if s is None:

@@ -148,6 +148,7 @@ def case_page(case_id: CaseIdPath, session: SessionDep, request: Request, submis
 
 @router.get("/cases/{case_id}/figure.png", response_class=FileResponse)
 def case_figure_png(case_id: CaseIdPath, session: SessionDep, settings: SettingsDep):
+    """PNG figure of a public case's truth; 404 for a hidden case."""
     c = get_case_or_404(session, case_id)
     if not truth_visible(c):
         raise ApiError(404, "hidden_case", f"case {case_id} is hidden: no figure of its truth",
@@ -166,6 +167,7 @@ def error_png(case_id: CaseIdPath, session: SessionDep, settings: SettingsDep,
 @router.get("/submissions/{submission_id}")
 @html_errors
 def submission_page(submission_id: SubmissionIdPath, factory: SessionFactoryDep, request: Request):
+    """HTML page of one submission: declaration, status and scores."""
     s = get_submission(submission_id, factory)
     meta = [["case", f"<a href='/cases/{escape(s.case_id)}'>{escape(s.case_id)}</a>"],
             ["method / team", escape(f"{s.method} / {s.team}")], ["status", escape(s.status)],

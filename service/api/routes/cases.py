@@ -21,6 +21,7 @@ def truth_public(c: Case) -> bool:
 
 
 def case_public(c: Case) -> CasePublic:
+    """A case as the API shows it: truth-derived figures only when the truth is public."""
     public = truth_public(c)
     return CasePublic(case_id=c.case_id, suite=c.suite.name, grid=c.grid, organs=c.organs, load_kind=c.load_kind,
                       load_scale=c.load_scale, magnitude_mm=c.magnitude_mm if public else None, split=c.split,
@@ -30,6 +31,7 @@ def case_public(c: Case) -> CasePublic:
 
 
 def get_case_or_404(session, case_id: str) -> Case:
+    """The case with this id, or an ``unknown_case`` 404."""
     c = crud.get_case(session, case_id)
     if c is None:
         raise ApiError(404, "unknown_case", f"no case {case_id!r}", "GET /api/v1/cases lists the cases")
@@ -38,6 +40,7 @@ def get_case_or_404(session, case_id: str) -> Case:
 
 @router.get("", response_model=list[CasePublic], summary="Cases, optionally of one suite")
 def list_cases(session: SessionDep, suite: str | None = Query(None, examples=["pelvis-v1"])):
+    """All cases, optionally of one suite, ordered by case id."""
     q = select(Case).join(Suite).order_by(Case.case_id)
     if suite:
         q = q.where(Suite.name == suite)
@@ -47,6 +50,7 @@ def list_cases(session: SessionDep, suite: str | None = Query(None, examples=["p
 @router.get("/{case_id}", response_model=CasePublic, responses=NOT_FOUND,
             summary="A case: grid, organs, load kind, magnitude, split, visibility, truth_self_score")
 def get_case(case_id: CaseIdPath, session: SessionDep):
+    """One case by id."""
     return case_public(get_case_or_404(session, case_id))
 
 
@@ -56,6 +60,7 @@ def get_case(case_id: CaseIdPath, session: SessionDep):
     summary="Download reference.nii.gz, deformed.nii.gz, reference_labels.nii.gz "
             "(and, for public suites, truth_forward/truth_inverse/truth_valid/deformed_labels)")
 def get_case_file(case_id: CaseIdPath, name: FileNamePath, session: SessionDep, settings: SettingsDep):
+    """Download one of a case's servable files (images, masks; truth only for public cases)."""
     case = get_case_or_404(session, case_id)
     if name not in servable_files(case):
         raise ApiError(404, "unknown_file", f"case {case_id} has no downloadable file {name!r}",

@@ -17,6 +17,8 @@ router = APIRouter(tags=["health"])
 @router.get("/healthz", response_model=Health, summary="Liveness: the process answers and reads its database",
             responses={503: {"description": "database unreachable"}})
 def healthz(request: Request, session: SessionDep, settings: SettingsDep):
+    """Liveness: database reachable, worker kind (celery, embedded or none) and case count; 503 if the database is
+    down."""
     try:
         n = session.scalar(select(func.count(Case.id))) or 0
     except Exception as exc:  # noqa: BLE001 - report, don't crash
@@ -31,6 +33,7 @@ def healthz(request: Request, session: SessionDep, settings: SettingsDep):
                 "outbox": {"pending": 0, "oldest_age_s": None, "failing": 0}}}}},
                 503: {"description": "a dependency is down; `checks` names it and why"}})
 def readyz(factory: SessionFactoryDep, settings: SettingsDep):
+    """Readiness checks and the outbox depth; 503 unless every check is ok."""
     checks = readiness(factory, settings)
     ok = all(v == "ok" for v in checks.values())
     body = {"status": "ready" if ok else "not_ready", "checks": checks, "outbox": _outbox(factory)}
@@ -51,6 +54,7 @@ def _outbox(factory) -> dict | None:
                 '# TYPE physreg_submissions gauge\nphysreg_submissions{status="queued"} 2.0\n'
                 'physreg_queue_depth 3.0\nphysreg_scoring_seconds_count 2.0\nphysreg_outbox_depth 0.0\n')}}}})
 def metrics(request: Request):
+    """Prometheus metrics of the app and the outbox, in the text exposition format."""
     from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
     body = generate_latest(request.app.state.metrics) + generate_latest(_outbox_registry(request.app))

@@ -20,6 +20,7 @@ CSV_EXAMPLE = ("suite,region,metric,stat,unit,rank,kind,team,method,mean,std,dis
 
 
 def board_response(body: bytes, fmt: str, suite: str, background: BackgroundTask | None = None) -> Response:
+    """A rendered board body as a JSON or CSV (attachment) response."""
     if fmt == "csv":
         return Response(body, media_type="text/csv", background=background,
                         headers={"Content-Disposition": f'attachment; filename="{suite}-leaderboard.csv"'})
@@ -121,6 +122,8 @@ async def get_leaderboard(request: Request, factory: SessionFactoryDep,
                           per_case: bool = Query(False, description="include per-case values (public or "
                                                  "released suites only)"),
                           format: Literal["json", "csv"] = "json"):
+    """The leaderboard of a suite for one region, metric and statistic, from the board cache (a stale body is refreshed
+    after the response)."""
     q = lb.Query(suite=suite, region=region, metric=metric, stat=stat, split=split, load_kind=load_kind,
                  per_case=per_case)
     cache: lb.BoardCache = request.app.state.board_cache

@@ -56,6 +56,7 @@ class MethodDetail(MethodPublic):
 
 
 def method_public(m: Method) -> MethodPublic:
+    """A method as the API shows it."""
     return MethodPublic(id=m.id, team=m.team.name, name=m.name, description=m.description, url=m.url,
                         version=m.version, parameters=m.parameters, created_at=m.created_at)
 
@@ -97,6 +98,7 @@ def method_detail(session: Session, method_id: int) -> MethodDetail:
 @router.post("", response_model=MethodPublic, status_code=201, summary="Create a method for the current team",
              responses={401: {"model": ErrorResponse}, 409: {"model": ErrorResponse}})
 def create_method(body: MethodCreate, team: CurrentTeam, session: SessionDep):
+    """Register a method for the calling team; 409 if the team already has one of that name."""
     writing(session)
     if crud.get_method(session, team, body.name) is not None:
         raise ApiError(409, "method_exists", f"team {team.name} already has a method {body.name!r}",
@@ -109,6 +111,7 @@ def create_method(body: MethodCreate, team: CurrentTeam, session: SessionDep):
 
 @router.get("", response_model=list[MethodPublic], summary="All methods of all teams")
 def list_methods(session: SessionDep):
+    """All methods of all teams, ordered by id."""
     return [method_public(m) for m in session.scalars(
         select(Method).options(selectinload(Method.team)).order_by(Method.id))]
 

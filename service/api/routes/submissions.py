@@ -155,6 +155,7 @@ def _grid(d: dict):
              openapi_extra=UPLOAD_FORM, summary="Upload a recovered displacement field for scoring")
 async def create_submission(case_id: CaseIdPath, request: Request, team: CurrentTeam, factory: SessionFactoryDep,
                             settings: SettingsDep):
+    """Upload a displacement field for a case (multipart); 202 with the queued submission."""
     case_pk, limit = await run_in_threadpool(_limit, factory, settings, case_id)
     declared_len = request.headers.get("content-length")
     if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:
@@ -183,6 +184,7 @@ def _status(factory, sid: int) -> str:
 @router.get("/submissions/{submission_id}", response_model=SubmissionPublic, responses={404: {"model": ErrorResponse}},
             summary="Status, error, warnings and per-region scores of a submission")
 def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
+    """One submission with its status and scores; 404 if unknown."""
     with factory() as s:
         sub = s.get(Submission, submission_id)
         if sub is None:
@@ -244,6 +246,7 @@ def _dry_run(factory, settings: Settings, up: ReceivedUpload) -> dict:
              openapi_extra=VALIDATE_FORM, summary="Dry run on a public case: checks, diagnostics and the score it "
              "would get; nothing stored, no quota used")
 async def validate_upload(request: Request, team: CurrentTeam, factory: SessionFactoryDep, settings: SettingsDep):
+    """Check an upload against a case without storing or scoring it (a dry run)."""
     limit = await run_in_threadpool(_validate_limit, factory, settings)
     declared_len = request.headers.get("content-length")
     if declared_len and declared_len.isdigit() and int(declared_len) > limit + 1024 * 1024:

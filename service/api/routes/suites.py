@@ -14,6 +14,7 @@ router = APIRouter(prefix="/suites", tags=["suites"])
 
 
 def suite_public(s: Suite) -> dict:
+    """A suite as the API shows it: counts, splits and load kinds of its cases."""
     return dict(name=s.name, description=s.description, visibility=s.visibility, released=s.released,
                 n_cases=len(s.cases), splits=sorted({c.split for c in s.cases}),
                 load_kinds=sorted({c.load_kind for c in s.cases if c.load_kind}))
@@ -21,6 +22,7 @@ def suite_public(s: Suite) -> dict:
 
 @router.get("", response_model=list[SuitePublic], summary="All suites, with their number of cases")
 def list_suites(session: SessionDep):
+    """All suites, ordered by name."""
     suites = session.scalars(select(Suite).options(selectinload(Suite.cases)).order_by(Suite.name))
     return [SuitePublic(**suite_public(s)) for s in suites]
 
@@ -28,6 +30,7 @@ def list_suites(session: SessionDep):
 @router.get("/{suite}", response_model=SuiteDetail, responses={404: {"model": ErrorResponse}},
             summary="One suite and its cases")
 def get_suite(suite: SuitePath, session: SessionDep):
+    """One suite with a summary of each of its cases; 404 if unknown."""
     s = crud.get_suite(session, suite)
     if s is None:
         raise ApiError(404, "unknown_suite", f"no suite named {suite!r}", "GET /api/v1/suites lists them")
