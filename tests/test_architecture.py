@@ -1,10 +1,12 @@
-"""Import rules of DESIGN.md "Package boundaries", checked with import-linter and grimp.
+"""Import rules of DESIGN.md "Package boundaries", checked with import-linter and grimp, and the
+one-line docstring every public function carries (issue 11).
 
 The contracts live in pyproject.toml ([tool.importlinter]); a negative control shows the same
 checker breaks on a tree that violates them, so the test can fail.
 """
 from __future__ import annotations
 
+import ast
 import os
 import shutil
 import subprocess
@@ -19,6 +21,8 @@ from scipy.sparse.csgraph import connected_components
 
 REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("physreg", "solver", "service", "benchmarks")
+# solver/ is not in the docstring rule yet: it still has public functions without one (issue 11).
+DOCSTRING_PACKAGES = ("physreg", "service", "benchmarks")
 
 
 def _lint_imports(cwd: Path, env_path: str) -> subprocess.CompletedProcess:
@@ -84,3 +88,38 @@ def test_cycle_finder_finds_a_cycle(tmp_path, monkeypatch):
     """))
     monkeypatch.syspath_prepend(str(tmp_path))
     assert _module_cycles(grimp.build_graph("cyc", cache_dir=None)) == [["cyc.a", "cyc.b"]]
+
+
+def _undocumented(source: str) -> list[str]:
+    """Public functions of a module (module level and in classes, not closures) without a docstring."""
+    out = []
+
+    def visit(node, prefix: str) -> None:
+        for ch in ast.iter_child_nodes(node):
+            if isinstance(ch, ast.ClassDef):
+                visit(ch, f"{prefix}{ch.name}.")
+            elif isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if not ch.name.startswith("_") and ast.get_docstring(ch) is None:
+                    out.append(f"{prefix}{ch.name}")
+    visit(ast.parse(source), "")
+    return out
+
+
+def test_public_functions_have_a_docstring():
+    missing = [f"{p.relative_to(REPO)}:{name}" for pkg in DOCSTRING_PACKAGES for p in sorted((REPO / pkg).rglob("*.py"))
+               for name in _undocumented(p.read_text())]
+    assert missing == []
+
+
+def test_docstring_check_finds_a_missing_one():
+    src = textwrap.dedent('''
+        def a():
+            """Documented."""
+        def b(): ...
+        def _c(): ...
+        class K:
+            def m(self):
+                def closure(): ...
+            async def n(self): ...
+    ''')
+    assert _undocumented(src) == ["b", "K.m", "K.n"]
