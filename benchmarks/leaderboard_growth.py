@@ -19,6 +19,9 @@ cache, and one render cost O(all score rows)). Reported per phase: leaderboard r
 p50/p99/max ms, errors, uploads scored, score rows stored. Beside it, on the grown database, the
 board's query as it was (every score row of the view, latest per case chosen in Python) against the
 query on ``latest_scores``, timed in this process with sqlite3.
+
+One module (about 300 lines) because it is one command whose two phases share the server set-up,
+the mixed load and the grown database.
 """
 from __future__ import annotations
 

@@ -13,6 +13,10 @@ AMG setup + AMG-CG solve, Jacobi-CG (up to --jacobi-max-dof) and scipy ``spsolve
 --direct-max-dof) on the same system, truth-field fill (forward + exact inverse) on a
 2.5M-voxel grid, and the warp of a CT-like image through the inverse field (scipy
 ``map_coordinates`` and SimpleITK). Peak RSS per stage is sampled by a background thread.
+
+One module (about 320 lines) because it is one command: the stages share the box problem, the
+per-level child process and the RSS sampler, and its report helpers already live in
+:mod:`benchmarks.scaling_report`.
 """
 from __future__ import annotations
 

@@ -1,4 +1,10 @@
-"""Database operations used by the API, the workers and the admin commands."""
+"""Database operations used by the API, the workers and the admin commands.
+
+One module (just over 300 lines) on purpose, as the template's ``crud.py``: it holds the writes and
+the shared look-ups of every table, so the claim, requeue and score-write rules (and their locks)
+sit side by side; its functions are small and grouped by table (teams and tokens, methods, suites
+and cases, submissions and their scores).
+"""
 from __future__ import annotations
 
 import hashlib
