@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+from datetime import datetime
 from pathlib import Path
 from typing import IO
 
@@ -279,3 +280,8 @@ def wait_scored(client: httpx.Client, url: str, ids: list[int], timeout_s: float
     if len(done) < len(ids):
         raise RuntimeError(f"only {len(done)} of {len(ids)} submissions finished in {timeout_s:.0f} s")
     return done
+
+
+def scoring_time_s(sub: dict) -> float:
+    """Scoring time (s) of a submission as the API reports it: ``finished_at - started_at``."""
+    return (datetime.fromisoformat(sub["finished_at"]) - datetime.fromisoformat(sub["started_at"])).total_seconds()

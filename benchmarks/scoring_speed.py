@@ -34,7 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.service_perf import PELVIS_V1, Server, _cli, _duration, _wait_scored, make_case, upload
+from benchmarks.live import Server, cli, scoring_time_s, wait_scored
+from benchmarks.service_perf import PELVIS_V1, upload
+from benchmarks.synthetic import make_case
 
 log = logging.getLogger(__name__)
 QUICK = (48, 36, 44)  # pelvis-quick's grid (X, Y, Z)
@@ -104,7 +106,7 @@ def speed(size, repeats: int, tmp: Path) -> dict:
     for kernels in ("numpy", "numba"):
         env = _env(data, PHYSREG_KERNELS=kernels)
         if kernels == "numpy":
-            token = _cli(env, "admin", "create-team", "speed").splitlines()[-1]
+            token = cli(env, "admin", "create-team", "speed").splitlines()[-1]
         with Server({**env, "PHYSREG_EMBEDDED_WORKER": "false"}, tmp / f"upload-{kernels}.log") as srv, \
                 httpx.Client(timeout=300) as client:
             ids = []
@@ -115,11 +117,11 @@ def speed(size, repeats: int, tmp: Path) -> dict:
                 ids.append(upload(client, srv.url, token, cid, buf, f"exact-{k}-{kernels}")[1]["id"])
                 buf.unlink()
         with Server(env, tmp / f"score-{kernels}.log") as srv, httpx.Client(timeout=60) as client:
-            done = _wait_scored(client, srv.url, ids, timeout_s=1800)
+            done = wait_scored(client, srv.url, ids, timeout_s=1800)
         bad = {i: d["error"] for i, d in done.items() if d["status"] != "scored"}
         if bad:
             raise RuntimeError(f"scoring failed: {bad}")
-        times = [_duration(done[i]) for i in ids]
+        times = [scoring_time_s(done[i]) for i in ids]
         res[kernels] = {"first_s": times[0], "warm_s": _spread(times[1:]), "all_s": times}
     res["speedup_warm_median"] = res["numpy"]["warm_s"]["median"] / res["numba"]["warm_s"]["median"]
     res["in_process"] = in_process(b, repeats)
@@ -189,7 +191,7 @@ def sustained(size, rate: float, duration_s: float, n_cases: int, tmp: Path, wor
     data = tmp / "data-load"
     cases = _cases(data, size, n_cases, suite="load")
     env = _env(data, PHYSREG_TRUTH_CACHE_SIZE=str(max(2, n_cases)))
-    token = _cli(env, "admin", "create-team", "load").splitlines()[-1]
+    token = cli(env, "admin", "create-team", "load").splitlines()[-1]
     with Server(env, tmp / "server-load.log") as srv:
         time.sleep(3.0)  # the worker's child starts and warms its kernels
         t0 = time.monotonic()
@@ -209,7 +211,7 @@ def sustained(size, rate: float, duration_s: float, n_cases: int, tmp: Path, wor
     scored = [s for s in subs if s["status"] == "scored"]
     lat = [(datetime.fromisoformat(s["finished_at"]) - datetime.fromisoformat(s["created_at"])).total_seconds()
            for s in scored]
-    score_s = [_duration(s) for s in scored]
+    score_s = [scoring_time_s(s) for s in scored]
     in_window = sum(1 for s, l in zip(scored, lat) if l is not None)
     return {"grid_xyz": list(size), "voxels": int(np.prod(size)), "rate_per_s": rate, "duration_s": duration_s,
             "cases": n_cases, "sent_s": t_sent, "sent": int(duration_s * rate), "accepted": len(accepted),

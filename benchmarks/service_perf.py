@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from . import live
-from .live import RssSampler, Server, cli, free_port, wait_scored
+from .live import RssSampler, Server, cli, free_port, scoring_time_s, wait_scored
 from .loadgen import CpuMeter, leaderboard_latency, leaderboard_phase, parse_wrk, wrk_latency
 from .synthetic import make_case
 
@@ -101,12 +101,6 @@ def bare_interpolation_s(bundle, repeats: int = 3) -> float:
             ndimage.map_coordinates(w[..., c], idx, order=1, mode="nearest", prefilter=False)
         best = min(best, time.perf_counter() - t0)
     return best
-
-
-def _duration(sub: dict) -> float:
-    from datetime import datetime
-
-    return (datetime.fromisoformat(sub["finished_at"]) - datetime.fromisoformat(sub["started_at"])).total_seconds()
 
 
 def _config(argv: list[str] | None) -> tuple[PerfConfig, argparse.Namespace]:
@@ -188,7 +182,7 @@ def _scoring_rows(bundles: dict, ids: dict, done: dict) -> list[dict]:
     """Per hidden case: the API's scoring times against a bare interpolation of the same field."""
     rows = []
     for cid, b in bundles.items():
-        times = [_duration(done[i]) for i in ids[cid]]
+        times = [scoring_time_s(done[i]) for i in ids[cid]]
         warm = float(np.median(times[1:])) if len(times) > 1 else times[0]
         bare = bare_interpolation_s(b)
         rows.append({"case": cid, "voxels": b.grid.n_voxels, "score_s_first": times[0], "score_s_all": times,
@@ -207,7 +201,7 @@ def _scoring_and_board_phases(cfg: PerfConfig, env: dict, tmp: Path, bundles: di
         if failed:
             raise RuntimeError(f"scoring failed: {failed}")
         results["scoring"] = _scoring_rows(bundles, ids, done)
-        results["scoring_public_with_diagnostics_s"] = [_duration(done[i]) for i in ids["perf-public"]]
+        results["scoring_public_with_diagnostics_s"] = [scoring_time_s(done[i]) for i in ids["perf-public"]]
         pub_scores = done[ids["perf-public"][0]]["scores"] or {}
         results["public_exact_inverse_eps_abs_mean_mm"] = pub_scores.get("domain", {}).get("eps_abs", {}).get("mean")
         results["diagnostic_warnings_on_exact_inverse"] = [done[i]["warnings"] for i in ids["perf-public"]]
