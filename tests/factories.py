@@ -310,3 +310,9 @@ def celery_worker(redis_env, data_dir: Path, db_url: str, log_path: Path):
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+
+
+def run_physreg(env: dict, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """``python -m physreg ARGS`` from the repo root with ``env``; its completed process (text output)."""
+    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=300, check=check)

@@ -1,39 +1,13 @@
 """`physreg submit` end to end: a real `physreg serve` subprocess, a token from `physreg admin`,
-uploads over HTTP through the participant client."""
+uploads over HTTP through the participant client (the ``server`` fixture is in conftest.py)."""
 import json
-import re
-import subprocess
-import sys
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from tests.service.browser import live_server
-from solver.bundle import BundleReader, write_bundle
-from tests.factories import smooth_affine_case
-
-REPO = Path(__file__).resolve().parents[2]
-
-
-def _cli(env, *args, check=True):
-    return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=300, check=check)
-
-
-@pytest.fixture(scope="module")
-def server(tmp_path_factory):
-    data = tmp_path_factory.mktemp("data")
-    case = smooth_affine_case("client-1")
-    case.suite = "clienttest"
-    case.scene = {"suite": "clienttest", "case_id": "client-1", "split": "train", "visibility": "public",
-                  "load": {"kind": "surface", "scale": 1.0}}
-    bundle = write_bundle(data / "cases" / "clienttest" / "client-1.h5", case)
-    with live_server(data, {"PHYSREG_EMBEDDED_MODE": "thread"}) as (url, env):
-        out = _cli(env, "admin", "create-team", "clientlab").stdout
-        token = re.search(r"prb_\S+", out).group(0)
-        yield {"url": url, "env": env, "token": token, "bundle": bundle, "tmp": data}
+from solver.bundle import BundleReader
+from tests.factories import run_physreg
 
 
 def test_submit_exact_inverse_scores_the_recorded_floor(server, tmp_path):
@@ -42,7 +16,7 @@ def test_submit_exact_inverse_scores_the_recorded_floor(server, tmp_path):
         floor = b.stats.get("truth_self_score")
     field = tmp_path / "inverse.npy"
     np.save(field, inverse)
-    r = _cli(server["env"], "submit", "--url", server["url"], "--token", server["token"], "--case", "client-1",
+    r = run_physreg(server["env"], "submit", "--url", server["url"], "--token", server["token"], "--case", "client-1",
              "--method", "exact", "--field", str(field), "--runtime-s", "2.5", "--wait", "--json", check=False)
     assert r.returncode == 0, r.stderr + r.stdout
     body = json.loads(r.stdout)
@@ -56,15 +30,15 @@ def test_submit_exact_inverse_scores_the_recorded_floor(server, tmp_path):
 def test_submit_reports_the_servers_error_and_exits_non_zero(server, tmp_path):
     bad = tmp_path / "bad.npy"
     np.save(bad, np.zeros((3, 4, 5, 3), np.float32))
-    r = _cli(server["env"], "submit", "--url", server["url"], "--token", server["token"], "--case", "client-1",
+    r = run_physreg(server["env"], "submit", "--url", server["url"], "--token", server["token"], "--case", "client-1",
              "--method", "m", "--field", str(bad), check=False)
     assert r.returncode == 1
     assert "wrong_grid" in r.stderr and "expected" in r.stderr
-    r = _cli(server["env"], "submit", "--url", server["url"], "--token", "prb_nope_nope", "--case", "client-1",
+    r = run_physreg(server["env"], "submit", "--url", server["url"], "--token", "prb_nope_nope", "--case", "client-1",
              "--method", "m", "--field", str(bad), check=False)
     assert r.returncode == 1 and "401" in r.stderr
     env = {k: v for k, v in server["env"].items() if k != "PHYSREG_TOKEN"}
-    r = _cli(env, "submit", "--url", server["url"], "--case", "client-1", "--method", "m", "--field", str(bad),
+    r = run_physreg(env, "submit", "--url", server["url"], "--case", "client-1", "--method", "m", "--field", str(bad),
              check=False)
     assert r.returncode == 2 and "PHYSREG_TOKEN" in r.stderr
 
@@ -74,7 +48,7 @@ def _run_reference(server, tmp_path, method, params=None, check=True):
             "--cache", str(tmp_path / "cache"), "--json"]
     if params:
         args += ["--params", json.dumps(params)]
-    r = _cli(server["env"], *args, check=False)
+    r = run_physreg(server["env"], *args, check=False)
     assert not check or r.returncode == 0, r.stderr
     return r
 

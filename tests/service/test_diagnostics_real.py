@@ -11,7 +11,7 @@ from service.ingest import Declared
 from solver.bundle import BundleReader, write_bundle
 from solver.fields import ras_to_lps
 from solver.scoring import CaseTruth
-from tests.benchmarks.test_client import smooth_affine_case
+from tests.factories import smooth_affine_case
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import pytest
 
 from solver.figures import error_magnitude, error_panel
 from solver.scoring import CaseTruth, score_field
-from tests.solver.test_bundle_scoring import affine_case
+from tests.factories import affine_case
 
 
 def _truth():

@@ -9,7 +9,7 @@ from solver.fastscore import combo_layout, kernels_choice, order_stats
 from solver.fields import composition_residual, jacobian_determinant, norm, sample_labels_displaced
 from solver.grid import Grid
 from solver.scoring import CaseTruth, score_field
-from tests.solver.test_bundle_scoring import affine_case
+from tests.factories import affine_case
 
 TOL = 1e-6
 ROT = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
