@@ -50,6 +50,13 @@ def _drop(mem_bytes: int) -> None:
         proc.wait()
 
 
+def child_pid(mem_bytes: int = MEM_BYTES) -> int | None:
+    """Pid of this process's ITK child for ``mem_bytes`` (bytes of address space), None if there is none."""
+    with _lock:
+        owner, proc = _children.get(mem_bytes, (None, None))
+        return proc.pid if proc is not None and owner == os.getpid() else None
+
+
 def stop() -> None:
     """Stop this process's ITK children (they are started again when needed)."""
     with _lock:

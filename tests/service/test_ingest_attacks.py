@@ -170,13 +170,13 @@ def test_itk_child_is_stopped_at_its_time_and_memory_limits():
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
     assert e.value.code == "corrupt_file" and "t.nii" in e.value.message
-    pid = itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid  # the child outlives a refused header ...
+    pid = itk_sandbox.child_pid()  # the child outlives a refused header ...
     with pytest.raises(IngestError):
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
-    assert itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid == pid
+    assert pid is not None and itk_sandbox.child_pid() == pid
     os.kill(pid, 9)  # ... and one that died is replaced
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
     with pytest.raises(IngestError) as e:
         itk_header_info(b"\0" * 352, ".nii", "t.nii", "NIfTI")
-    assert e.value.code == "corrupt_file" and itk_sandbox._children[itk_sandbox.MEM_BYTES][1].pid != pid
+    assert e.value.code == "corrupt_file" and itk_sandbox.child_pid() not in (None, pid)
