@@ -7,8 +7,7 @@ from html import escape
 import numpy as np
 from matplotlib.image import imread
 
-from tests.factories import register, truth_inverse, write_case
-from tests.factories import score_all
+from tests.factories import register, score_all, truth_inverse, write_case
 
 
 def test_public_case_page_shows_slices_and_truth_statistics(api, data_dir):
@@ -61,7 +60,7 @@ def test_error_map_is_the_scored_error_and_is_cached(api, data_dir):
     pub = write_case(data_dir, "pub-3", "pub", t=[3.0, -2.0, 4.0])
     register(api.factory, pub)
     sid = api.upload("pub-3", 0.5 * truth_inverse(pub), method="half").json()["id"]
-    _score_all(api)
+    score_all(api)
     page = api.client.get(f"/cases/pub-3?submission={sid}")
     assert page.status_code == 200 and f"/cases/pub-3/error.png?submission={sid}" in page.text
     png = api.client.get(f"/cases/pub-3/error.png?submission={sid}")
@@ -84,7 +83,7 @@ def test_error_map_only_for_scored_submissions_of_this_public_case(api, data_dir
     r = api.client.get(f"/cases/pub-4/error.png?submission={queued}")
     assert r.status_code == 409 and r.json()["error"]["code"] == "not_scored"
     hidden = api.upload("hid-2", truth_inverse(hid), method="h").json()["id"]
-    _score_all(api)
+    score_all(api)
     r = api.client.get(f"/cases/pub-5/error.png?submission={queued}")  # a submission of another case
     assert r.status_code == 404 and r.json()["error"]["code"] == "unknown_submission"
     for url in (f"/cases/hid-2/error.png?submission={hidden}", f"/cases/hid-2?submission={hidden}"):
