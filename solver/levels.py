@@ -1,18 +1,21 @@
 """Mesh levels: solve one level, compare levels, estimate each level's error, pick the one to ship.
 
 The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only
-near the prostate, solver/mesh.py). Levels are solved coarse to fine; after each solve every
-solved level gets a per-region estimate of its mean error (domain and every labelled region;
-``level_estimates``): Richardson from its difference with the next level, with the rate observed
-from the two differences around it clamped to [1, 2] (a difference x2 when no rate is observed),
-or, for the finest solved level, the last difference extrapolated the same way. Only uniform levels
-(every interface refined) are solved: a local (prostate-only) sub-voxel level misses the error
-carried in from the coarse surroundings (an audit found a 1 mm uniform re-solve 2.2x further
-from the shipped field than the local estimate said), so it is skipped and reported. The coarsest
-level whose worst region estimate is within
-``scene.discretization_tol_mm`` and whose mesh materials agree with the voxel labels (organ
-Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the finest is shipped and the report's
-``warning`` says so. The report records every level's region estimates and the kind of each.
+near the prostate when ``subvoxel_margin_mm`` is set, solver/mesh.py; such local levels are skipped:
+an audit found a 1 mm uniform re-solve 2.2x further from the shipped field than the local estimate
+said). Uniform levels refine every interface; at and below one voxel they share one geometry (organs
+at the voxel labels, bones at ``bone_factor`` voxels), above it the tets sample the labels.
+
+The error estimate (``level_estimates``, per region: domain and every labelled region). Rates observed
+per region from these levels are not usable: the 2 -> 1 voxel step mixes the geometry's first-order
+error with the discretization's, so d(1, 0.5) / d(2, 1) ranged 0.14 to 0.85 by region on pelvis-quick
+c00 exp1 (and 0.58 to 2.98 on exp2, with bones still changing geometry below a voxel), and the old
+Richardson estimate missed a one-level-finer solve by up to 7x. Instead the finest level's error is
+the sum of the differences still to come, each F times the one before (F/(1-F) x the last one), with
+one contraction F per load type fitted on one case and checked on another (``CALIBRATION``); a coarser
+level's error is its difference to the finest plus that. The coarsest level whose worst region estimate is within ``scene.discretization_tol_mm`` and
+whose mesh materials agree with the voxel labels (organ Dice >= ``mesh.min_organ_dice``) is shipped;
+if none does, the finest is shipped and the report's ``warning`` says so.
 """
 from __future__ import annotations
 
@@ -28,8 +31,18 @@ from solver.loads import BoundaryConditions, boundary_conditions
 from solver.mesh import PelvisMesh, build_mesh, mesh_label_dice
 
 SCORED_REGIONS = ("prostate", "bladder", "rectum")
-MIN_RATE = 1.0               # staircase geometry: first order; used when no rate can be observed
-MAX_RATE = 2.0               # P1 in L2 at best: observed rates are clamped to [MIN_RATE, MAX_RATE]
+# Contraction F = d_k+1 / d_k of the per-region mean differences between successive uniform levels,
+# fitted once per load type (geometric mean over the scored regions) on pelvis-quick c00 with levels
+# 2, 1 and 0.5 voxels (8/4/2 mm): see CALIBRATION. The finest level's error is F/(1-F) x its last difference.
+CONTRACTION = {"dirichlet": 0.21, "pressure": 0.68}
+DEFAULT_CONTRACTION = max(CONTRACTION.values())
+CALIBRATION = {
+    "fitted_on": {"dirichlet": "pelvis-quick-c00-exp1", "pressure": "pelvis-quick-c00-exp2"},
+    "levels_voxels": [2.0, 1.0, 0.5],
+    "statistic": "geometric mean over domain and every labelled region of d(1, 0.5) / d(2, 1)",
+    # per-region range of that ratio on the fitting case (a ratio test passes if within [F/2, 2F])
+    "range_on_fit": {"dirichlet": [0.136, 0.385], "pressure": [0.346, 1.665]},
+}
 
 
 @dataclass
@@ -133,76 +146,46 @@ def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, score
     return out
 
 
-def observed_rate(d_coarse: float | None, d_fine: float) -> tuple[float, float | None]:
-    """Convergence rate from two successive differences, clamped to [MIN_RATE, MAX_RATE].
+def contraction_for(load) -> tuple[float, str]:
+    """(contraction F, load type) for a load: Dirichlet surface data (match, surface) or a pressure."""
+    kind = "pressure" if getattr(load, "kind", None) == "pressure" else "dirichlet"
+    return CONTRACTION[kind], kind
 
-    Returns (rate used, rate observed or None). Without a usable pair the rate is MIN_RATE,
-    the pessimistic end (first order, as a staircase geometry gives).
+
+def _region_estimate(d, ok: list[int], k: int, F: float) -> tuple[float, str] | None:
+    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j."""
+    usable = [j for j in ok if d(j) is not None]
+    if not usable:
+        return None
+    last = usable[-1]                      # the finest uniform pair: e_last+1 = d_last F / (1 - F)
+    tail = d(last) * F / (1.0 - F)
+    if k > last:
+        kind = (f"finest: last difference (levels {last}-{last + 1}, 0-based) x F/(1-F), F = {F:g}"
+                if k == last + 1 else f"carried from level {last + 1} (a local level refines no surroundings)")
+        return float(tail), kind
+    between = [d(j) for j in range(k, last + 1) if j in usable]
+    return float(sum(between) + tail), f"differences to the finest level + its error (F = {F:g})"
+
+
+def level_estimates(diffs: list[dict], local: list[bool], k: int, coarse: list[bool] | None = None,
+                    contraction: float | None = None) -> dict:
+    """Estimated mean error of level k per region, from the differences between uniform levels.
+
+    ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is refined only
+    near the prostate (its comparisons speak for no region). With the last uniform difference d_L and
+    the calibrated contraction F (``CONTRACTION``; each further difference F times the one before), the
+    finest level's error is the sum of the differences still to come, e_L+1 = d_L F / (1 - F) (Richardson
+    with 2^-p = F), and a coarser level's is e_k = d_k + ... + d_L + e_L+1. ``coarse`` is accepted and
+    not used: the contraction was fitted on levels that cross the voxel size (module doc).
     """
-    if d_coarse is None or not (d_coarse > 0 and d_fine > 0):
-        return MIN_RATE, None
-    obs = float(np.log2(d_coarse / d_fine))
-    return float(np.clip(obs, MIN_RATE, MAX_RATE)), obs
-
-
-def _rate(prev: float | None, dj: float, trusted: bool) -> tuple[float, float | None, str]:
-    """(rate used, rate observed, how): the observed rate clamped, or MIN_RATE when it is not trusted."""
-    p, obs = observed_rate(prev, dj)
-    if obs is None:
-        return p, obs, "assumed"
-    if not trusted:
-        return MIN_RATE, obs, f"observed {obs:.2f}, not trusted: a level coarser than a voxel"
-    return p, obs, f"observed {obs:.2f}"
-
-
-def _region_estimate(d, ok: list[int], k: int, trusted) -> tuple[float, str] | None:
-    """(estimate, kind) of level k for one region; ``d(j)`` its difference j/j+1, ``ok`` the usable j,
-    ``trusted(j)`` whether the rate from differences j-1 and j may be used."""
-    if k in ok and d(k) is not None:
-        j = k
-        prev = d(k - 1) if (k - 1) in ok else None
-        p, obs, how = _rate(prev, d(k), trusted(k))
-        e = d(k) * 2.0 ** p / (2.0 ** p - 1.0)
-        kind = f"richardson (rate {p:.2f}, {how})" if obs is not None else "difference x2 (rate 1)"
-    else:
-        below = [j for j in ok if j < k and d(j) is not None]
-        if not below:
-            return None
-        j = below[-1]
-        prev = d(j - 1) if (j - 1) in ok else None
-        p, obs, how = _rate(prev, d(j), trusted(j))
-        # extrapolate level j+1's error, then carry it to k (levels j+1..k did not refine this region)
-        e = d(j) / (2.0 ** p - 1.0)
-        kind = f"extrapolated from levels {j}-{j + 1} (0-based; rate {p:.2f}, {how})"
-    if obs is not None and obs < 0:  # differences grow: no rate to trust, take the larger one x2
-        e, kind = 2.0 * max(prev, d(j)), f"not converging (observed rate {obs:.2f}): larger difference x2"
-    return float(e), kind
-
-
-def level_estimates(diffs: list[dict], local: list[bool], k: int, coarse: list[bool] | None = None) -> dict:
-    """Estimated error of level k per scored region, from the differences between levels.
-
-    ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is a
-    sub-voxel level refined only near the prostate. With the rate p (observed from the two
-    differences around level k, clamped to [1, 2]; 1 with one difference):
-    - a level with a finer solve: e_k = d_k 2^p / (2^p - 1)  ("richardson"; "difference x2" at p = 1
-      without a rate), since e_k = d_k + e_k+1 and e_k+1 = e_k / 2^p;
-    - the finest solved level: e_k = d_k-1 / (2^p - 1)  ("extrapolated").
-    Only comparisons of two uniform levels count: a local (prostate-only) level does not see the error
-    carried in from the coarse surroundings, so for every region, the prostate included, a local
-    level keeps the extrapolation of the last uniform pair. ``coarse[j]`` says level j is coarser than
-    a voxel: its tets sample the labels, so the geometry changes with the level, and a rate observed
-    with it is not trusted (the pessimistic rate 1 is used; on pelvis-v1 s0 exp1 the rectum showed
-    1.75 on 8/4/2 mm and 0.35 on 4/2/1 mm).
-    """
+    F = DEFAULT_CONTRACTION if contraction is None else float(contraction)
     out = {"regions": {}, "kind": {}}
     names = {r for dj in diffs for r, v in dj.items() if isinstance(v, dict)}
+    ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
     for r in ["domain"] + sorted(names - {"domain"}):
         def d(j):
             return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
-        # only comparisons of two uniform levels speak: a local level leaves the surroundings' error
-        ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
-        est = _region_estimate(d, ok, k, lambda j: coarse is None or j < 1 or not coarse[j - 1])
+        est = _region_estimate(d, ok, k, F)
         if est is not None:
             out["regions"][r], out["kind"][r] = est
     if out["regions"]:
@@ -226,10 +209,10 @@ def organ_dice_ok(dice: dict, floor: float) -> bool:
     return all((dice.get(o) or 0.0) >= floor for o in SCORED_REGIONS if o in dice)
 
 
-def _first_eligible(diffs, local, coarse, dices, tol, floor) -> int | None:
+def _first_eligible(diffs, local, coarse, dices, tol, floor, F) -> int | None:
     """The coarsest solved level whose estimate is within ``tol`` with organ Dice ok."""
     for j in range(len(dices)):
-        est = level_estimates(diffs, local, j, coarse)
+        est = level_estimates(diffs, local, j, coarse, F)
         if est["estimate_mm"] is not None and est["estimate_mm"] <= tol and organ_dice_ok(dices[j], floor):
             return j
     return None
@@ -253,6 +236,8 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
         return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
     local = [False] * len(levels)
     coarse = [h > 1.0 for h in levels]
+    F, load_type = contraction_for(load or scene.load)
+    report["contraction"] = {"F": F, "load_type": load_type, "calibration": CALIBRATION}
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []
     elastic = elastic_mask(anat.labels, scene.materials)
@@ -268,13 +253,13 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
         diffs.append(field_difference(fields[k - 1], fields[k], anat.labels, elastic, anat.labels_table))
         if k > 1:
             fields[k - 1] = None  # the coarsest stays for the box sensitivity
-        chosen = _first_eligible(diffs, local[: k + 1], coarse, dices, tol, floor)
+        chosen = _first_eligible(diffs, local[: k + 1], coarse, dices, tol, floor, F)
         if chosen is not None:
             break
     last = len(sols) - 1
     chosen = last if chosen is None else chosen
     for j in range(last + 1):
-        est = level_estimates(diffs, local[: last + 1], j, coarse)
+        est = level_estimates(diffs, local[: last + 1], j, coarse, F)
         entry = {"fine_voxels": levels[j], "n_dof": 3 * sols[j].mesh.n_nodes,
                  "local_refinement": local[j], "estimate_mm": est["estimate_mm"],
                  "region_estimates_mm": est["regions"], "kind": est["kind"],

@@ -101,6 +101,29 @@ def box_margin(settings, box_margin_mm: float | None = None) -> float:
     return float(box_margin_mm if box_margin_mm is not None else getattr(settings, "box_margin_mm", 0.0))
 
 
+def padding_widths(margin: float, coarse: int, grading: float) -> np.ndarray:
+    """Widths (index units) of the padding cells beyond one ROI face, from the face outward.
+
+    ``grading`` 1: whole coarse cells, the margin rounded up. ``grading`` > 1: widths coarse * grading^i
+    (a cheap far field: the cell count grows with the log of the margin) and an outer cell that takes
+    the rest, so a larger margin changes only the outermost cells.
+    """
+    if margin <= 0:
+        return np.zeros(0)
+    if grading <= 1.0:
+        return np.full(int(np.ceil(margin / coarse - 1e-9)), float(coarse))
+    w: list[float] = []
+    while sum(w) + coarse * grading ** len(w) <= margin + 1e-9:
+        w.append(coarse * grading ** len(w))
+    rest = margin - sum(w)
+    if rest > 1e-9:
+        if w and rest < 0.5 * w[-1]:
+            w[-1] += rest
+        else:
+            w.append(rest)
+    return np.asarray(w)
+
+
 def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
                box_margin_mm: float | None = None):
     """Graded Kuhn mesh of the mechanical box in index space: (p (N,3), t (M,4), rounds).
@@ -113,10 +136,13 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     c = int(settings.coarse_voxels)
     axes, roi_hi = [], []
     margin_mm = box_margin(settings, box_margin_mm)
+    grading = float(getattr(settings, "box_grading", 1.0) or 1.0)
     for n, s in zip(grid.size, grid.spacing):
         ncell = int(np.ceil(n / c))
-        pad = int(np.ceil(margin_mm / (c * float(s)) - 1e-9))  # whole coarse cells beyond the image ROI
-        axes.append(-0.5 + c * np.arange(-pad, ncell + pad + 1, dtype=np.float64))
+        inner = -0.5 + c * np.arange(0, ncell + 1, dtype=np.float64)
+        pad = padding_widths(margin_mm / float(s), c, grading)
+        cum = np.cumsum(pad)
+        axes.append(np.concatenate([inner[0] - cum[::-1], inner, inner[-1] + cum]))
         roi_hi.append(-0.5 + c * ncell)
     roi_hi = np.asarray(roi_hi)
     m = MeshTet.init_tensor(*axes)
@@ -127,8 +153,10 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     d_if = ndimage.distance_transform_edt(~interface_voxels(soft))  # voxel units
     d_bone = ndimage.distance_transform_edt(~interface_voxels(rigid.astype(np.int8))) if rigid.any() \
         else np.full(labels.shape, np.inf)
-    bone_h = (max(float(fine_voxels), 1.0) if settings.subvoxel_margin_mm is not None else fine_voxels) \
-        * settings.bone_factor
+    # bone interfaces get bone_factor x the level above one voxel, the level itself at or below it: the
+    # levels at or below a voxel then share one geometry (organs and bones at the voxel labels), so their
+    # differences converge (bones at 2 voxels there left d(1, 0.5) / d(2, 1) at 0.06 to 2.5 by region)
+    bone_h = float(fine_voxels) * (settings.bone_factor if fine_voxels > 1.0 else 1.0)
     prost = labels == L.PROSTATE
     sp = np.asarray(grid.spacing, float)
     if prost.any():

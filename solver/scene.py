@@ -278,9 +278,12 @@ class MeshSettings(_Model):
     subvoxel_margin_mm: float | None = Field(4.0, ge=0.0)
     select_level: bool = True                   # False: use levels[0] and skip the estimate
     min_organ_dice: float = Field(0.95, ge=0.0, le=1.0)  # a shipped level resolves prostate, bladder, rectum
-    # mechanical box: the image ROI grown by this on every side (coarse cells, nearest ROI label), faces fixed;
-    # 64 mm: 32 mm more changes pelvis-quick s0 exp1/exp2 region means by <= 0.021 mm (exp2 bladder wall)
-    box_margin_mm: float = Field(64.0, ge=0.0)
+    # mechanical box: the image ROI grown by this on every side (unrefined cells, nearest ROI label), faces
+    # fixed. 64 mm of uniform 16 mm cells let 32 mm more move a region mean by 0.17 mm (pelvis-quick c00);
+    # 320 mm of cells growing 1.5x outward (6 per side) approximate the surrounding body as unbounded
+    box_margin_mm: float = Field(320.0, ge=0.0)
+    # padding cell widths grow by this factor outward from the ROI (1: uniform coarse cells)
+    box_grading: float = Field(1.5, ge=1.0)
 
     @field_validator("coarse_voxels")
     @classmethod

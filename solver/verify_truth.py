@@ -1,12 +1,12 @@
 """``physreg verify`` checks of the truth's error bar, on one case per experiment type (s0 exp1, s0 exp2).
 
 - ``discretization_estimate``: the shipped level's per-region estimate (solver/levels.py, uniform
-  levels) against a one-level-finer uniform solve. Per scored region, the ratio of the actual mean
-  difference |u_k - u_k+1| to the estimate must lie in [0.5, 2] (an exact estimate at rate p gives
-  1 - 2^-p, 0.5 to 0.75). Also reported: ``error_ratio``, the shipped level's error as the finer
-  solve sees it (Richardson, solver/levels.py) over the estimate. Quick mode: pelvis-quick (4 mm
-  voxels, shipped 4 mm, finer 2 mm); full:
-  pelvis-v1 (2 mm voxels, shipped 2 mm, finer 1 mm).
+  levels, calibrated contraction) against a one-level-finer uniform solve. Per scored region, the ratio
+  of the actual mean difference |u_k - u_k+1| to the estimate must lie in [0.5, 2]: the estimate of the
+  finest level is d_k-1 F/(1-F) (F the calibrated contraction), so an exact contraction gives 1 - F. Also reported:
+  ``error_ratio``, the shipped level's error as the finer solve sees it (d_k / (1 - F)) over the estimate.
+  Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full: pelvis-v1 (2 mm voxels,
+  shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
   side, at the shipped level and at the coarsest level (the one a build measures per case); passes
   if the shipped level's is within the discretization tolerance in every region.
@@ -34,8 +34,8 @@ def _case(quick: bool, tag: str):
 
 def estimate_against_finer(scene, anat) -> dict:
     """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
-    from solver.levels import (elastic_mask, field_difference, level_estimates, sample_solution, solve_level,
-                               solve_with_level_selection)
+    from solver.levels import (contraction_for, elastic_mask, field_difference, level_estimates, sample_solution,
+                               solve_level, solve_with_level_selection)
     from solver.loads import day2_targets
 
     t0 = time.perf_counter()
@@ -53,12 +53,13 @@ def estimate_against_finer(scene, anat) -> dict:
     # the error of the shipped level as the finer solve sees it (Richardson with the observed rate)
     k = [e["fine_voxels"] for e in rep["levels"]].index(h)
     diffs = [e["difference_to_next"] for e in rep["levels"][:k]] + [diff]
-    seen = level_estimates(diffs, [False] * (k + 2), k)["regions"]
+    F, load_type = contraction_for(scene.load)
+    seen = level_estimates(diffs, [False] * (k + 2), k, contraction=F)["regions"]
     lo, hi = RATIO_RANGE
     return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
             "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
-            "estimate_mm": est, "kind": rep.get("kind"), "actual_difference_mm": {r: diff[r]["mean"] for r in est
-                                                                                   if r in diff},
+            "estimate_mm": est, "kind": rep.get("kind"), "contraction": {"F": F, "load_type": load_type},
+            "actual_difference_mm": {r: diff[r]["mean"] for r in est if r in diff},
             "ratio": ratio, "ratio_range": list(RATIO_RANGE), "richardson_with_finer_mm": seen,
             "error_ratio": {r: seen[r] / est[r] for r in ratio if r in seen},
             "passed": bool(ratio) and all(lo <= v <= hi for v in ratio.values()),
