@@ -1,21 +1,22 @@
 """Mesh levels: solve one level, compare levels, estimate each level's error, pick the one to ship.
 
-The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only
-near the prostate when ``subvoxel_margin_mm`` is set, solver/mesh.py; such local levels are skipped:
-an audit found a 1 mm uniform re-solve 2.2x further from the shipped field than the local estimate
+The scene lists fine sizes (voxels) from coarse to fine (a size below one voxel refines only near
+the prostate when ``subvoxel_margin_mm`` is set, solver/mesh.py; such local levels are skipped: an
+audit found a 1 mm uniform re-solve 2.2x further from the shipped field than the local estimate
 said). Uniform levels refine every interface; at and below one voxel they share one geometry (organs
-at the voxel labels, bones at ``bone_factor`` voxels), above it the tets sample the labels.
+and bones at the voxel labels), above it the tets sample the labels.
 
-The error estimate (``level_estimates``, per region: domain and every labelled region). Rates observed
-per region from these levels are not usable: the 2 -> 1 voxel step mixes the geometry's first-order
-error with the discretization's, so d(1, 0.5) / d(2, 1) ranged 0.14 to 0.85 by region on pelvis-quick
-c00 exp1 (and 0.58 to 2.98 on exp2, with bones still changing geometry below a voxel), and the old
-Richardson estimate missed a one-level-finer solve by up to 7x. Instead the finest level's error is
-the sum of the differences still to come, each F times the one before (F/(1-F) x the last one), with
-one contraction F per load type fitted on one case and checked on another (``CALIBRATION``); a coarser
-level's error is its difference to the finest plus that. The coarsest level whose worst region estimate is within ``scene.discretization_tol_mm`` and
-whose mesh materials agree with the voxel labels (organ Dice >= ``mesh.min_organ_dice``) is shipped;
-if none does, the finest is shipped and the report's ``warning`` says so.
+The error estimate (``level_estimates``, per region: domain and every labelled region). Rates
+observed per region from these levels are not usable: the 2 -> 1 voxel step mixes the geometry's
+first-order error with the discretization's, so d(1, 0.5) / d(2, 1) ranged 0.14 to 0.85 by region on
+pelvis-quick c00 exp1 (and 0.58 to 2.98 on exp2, with bones still changing geometry below a voxel),
+and the old estimate's ratio to a one-level-finer solve's difference was 0.14 to 2.98 by region. Instead the finest
+level's error is the sum of the differences still to come, each F times the one before (F/(1-F) x
+the last one), with one contraction F per load type fitted on one case and checked on another
+(``CALIBRATION``); a coarser level's error is its difference to the finest plus that. The coarsest
+level whose worst region estimate is within ``scene.discretization_tol_mm`` and whose mesh materials
+agree with the voxel labels (organ Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the
+finest is shipped and the report's ``warning`` says so.
 """
 from __future__ import annotations
 
@@ -42,6 +43,9 @@ CALIBRATION = {
     "statistic": "geometric mean over domain and every labelled region of d(1, 0.5) / d(2, 1)",
     # per-region range of that ratio on the fitting case (a ratio test passes if within [F/2, 2F])
     "range_on_fit": {"dirichlet": [0.136, 0.385], "pressure": [0.346, 1.665]},
+    # the check on another anatomy, pelvis-quick c01: its own geometric mean and per-region range
+    "check": {"case": "pelvis-quick-c01", "dirichlet": {"geo_mean": 0.233, "range": [0.170, 0.399]},
+              "pressure": {"geo_mean": 0.836, "range": [0.414, 1.689]}},
 }
 
 

@@ -2,9 +2,10 @@
 
 - ``discretization_estimate``: the shipped level's per-region estimate (solver/levels.py, uniform
   levels, calibrated contraction) against a one-level-finer uniform solve. Per scored region, the ratio
-  of the actual mean difference |u_k - u_k+1| to the estimate must lie in [0.5, 2]: the estimate of the
-  finest level is d_k-1 F/(1-F) (F the calibrated contraction), so an exact contraction gives 1 - F. Also reported:
-  ``error_ratio``, the shipped level's error as the finer solve sees it (d_k / (1 - F)) over the estimate.
+  of the actual mean difference |u_k - u_k+1| to the estimate must lie in [0.5, 2]: the estimate of
+  the finest level is d_k-1 F/(1-F) (F the calibrated contraction), so an exact contraction gives
+  1 - F (a test built for rates 1 to 2, F <= 0.5). Also reported: ``error_ratio``, the shipped
+  level's error as the finer solve sees it (d_k / (1 - F)) over the estimate.
   Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full: pelvis-v1 (2 mm voxels,
   shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
