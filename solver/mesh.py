@@ -7,15 +7,18 @@ the level's fine size. A level below one voxel refines only within
 ``subvoxel_margin_mm`` of the prostate (the scored organ whose field converges slowest);
 everywhere else it stops at one voxel. The mesh lives in index space with nodes on voxel corners, so
 at a fine size of one voxel or less every fine tet lies inside one voxel and its
-material (the label at its centroid) equals the voxel label. Bisection of Kuhn cells
-keeps the tets in a few similarity classes, so quality does not degrade with depth.
+material (the label at its centroid) equals the voxel label; bone interfaces get ``bone_factor`` x
+the level above one voxel and the level itself at or below it, so those levels share one geometry.
+Bisection of Kuhn cells keeps the tets in a few similarity classes, so quality does not degrade with
+depth.
 
 Bones (role ``rigid``), lumens (``lumen``) and ``outside`` tets are removed: bones are
 zero-displacement boundaries, lumens hollow cavities (free or pressurised walls).
 
-The mechanical box is the grid's box grown by ``box_margin_mm`` on every side, in whole coarse
-cells that are never refined and take the nearest ROI label (the anatomy at the ROI faces
-continues outward); its faces (``sets["roi_boundary"]``) are fixed. Organ surface sets and lumen
+The mechanical box is the grid's box grown by ``box_margin_mm`` on every side, in cells that are
+never refined and take the nearest ROI label (the anatomy at the ROI faces continues outward):
+coarse cells growing ``box_grading`` x outward (``padding_widths``; 1: whole coarse cells). Its
+faces (``sets["roi_boundary"]``) are fixed. Organ surface sets and lumen
 faces, where loads go, are kept inside the image ROI only. ``PelvisMesh.in_roi`` marks the tets
 of the image ROI, over which strain statistics are taken.
 """

@@ -272,7 +272,7 @@ class MeshSettings(_Model):
     coarse_voxels: int = Field(4, ge=1)
     levels: list[float] = Field(default_factory=lambda: [1.0, 0.5])
     band: float = Field(0.5, ge=0.0)            # refine within (sqrt(3)/2 + band) * h of an interface
-    bone_factor: float = Field(2.0, ge=1.0)     # bone interfaces are refined to bone_factor * fine
+    bone_factor: float = Field(2.0, ge=1.0)     # bone interfaces: bone_factor * fine above a voxel, fine below
     prostate_margin_mm: float = Field(8.0, ge=0.0)  # fine inside and around the prostate
     # levels < 1 voxel refine only this close to the prostate; None: like any level (all interfaces)
     subvoxel_margin_mm: float | None = Field(4.0, ge=0.0)
@@ -280,7 +280,8 @@ class MeshSettings(_Model):
     min_organ_dice: float = Field(0.95, ge=0.0, le=1.0)  # a shipped level resolves prostate, bladder, rectum
     # mechanical box: the image ROI grown by this on every side (unrefined cells, nearest ROI label), faces
     # fixed. 64 mm of uniform 16 mm cells let 32 mm more move a region mean by 0.17 mm (pelvis-quick c00);
-    # 320 mm of cells growing 1.5x outward (6 per side) approximate the surrounding body as unbounded
+    # 320 mm of cells growing 1.5x outward (6 per side): 32 mm more moves a region mean by <= 0.0022 mm
+    # (pelvis-quick c00 exp1 0.0016 mm in fat, exp2 0.0022 mm in rectus abdominis; 4 mm level, 173k DOF)
     box_margin_mm: float = Field(320.0, ge=0.0)
     # padding cell widths grow by this factor outward from the ROI (1: uniform coarse cells)
     box_grading: float = Field(1.5, ge=1.0)

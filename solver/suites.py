@@ -25,9 +25,9 @@ from this code. The hidden split's key is derived from a secret that only the se
 reproduce the hidden cases.
 
 - ``pelvis-v1``: 2 mm voxels, 96 x 72 x 88 (192 x 144 x 176 mm ROI holding all organs, 40 mm above the dome);
-  mesh levels 8, 4 and 2 mm at the organ interfaces (16 mm far away), then 1 mm within 4 mm of
-  the prostate; the uniform levels give observed rates for bladder, rectum and domain, the local
-  one a Richardson estimate for the prostate (pipeline.level_estimates).
+  uniform mesh levels 8, 4 and 2 mm at the organ and bone interfaces (16 mm far away; the 1 mm
+  level listed refines only near the prostate and is skipped, solver/levels.py), whose last
+  difference gives the discretization estimate (solver/levels.py ``CONTRACTION``).
 - ``pelvis-quick``: 4 mm voxels, 48 x 36 x 44 over the same ROI; mesh levels 8 mm and
   4 mm (16 mm far away). The demo suite, built in minutes. Its public anatomies and loads are
   those of ``pelvis-v1`` (the public seeds do not depend on the suite's name).
