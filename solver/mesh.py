@@ -160,6 +160,8 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     # levels at or below a voxel then share one geometry (organs and bones at the voxel labels), so their
     # differences converge (bones at 2 voxels there left d(1, 0.5) / d(2, 1) at 0.06 to 2.5 by region)
     bone_h = float(fine_voxels) * (settings.bone_factor if fine_voxels > 1.0 else 1.0)
+    if settings.subvoxel_margin_mm is not None:
+        bone_h = max(bone_h, 1.0)  # a local sub-voxel level leaves the bones at the one-voxel level's size
     prost = labels == L.PROSTATE
     sp = np.asarray(grid.spacing, float)
     if prost.any():

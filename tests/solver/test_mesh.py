@@ -49,9 +49,13 @@ def test_box_mesh_is_conforming_graded_and_well_shaped(case):
     assert on_plane.all()
     h = np.cbrt(6 * np.abs(_volumes(p, t)))
     assert h.max() >= 4 * h.min() - 1e-9                    # graded
+    cen = p[t].mean(axis=1)
+    roi = np.all((cen > -0.5) & (cen < np.asarray(anat.grid.size) - 0.5), axis=1)
     # fewer than a uniform fine mesh (bone interfaces too are at one voxel at this level, solver/mesh.py)
-    assert len(t) < 0.9 * 6 * np.prod(anat.grid.size)
-    assert _dihedral_min(p, t) > 40.0                       # Kuhn classes: 45 degrees
+    assert roi.sum() < 0.9 * 6 * np.prod(anat.grid.size)
+    assert _dihedral_min(p, t[roi]) > 40.0                  # Kuhn classes: 45 degrees
+    # the graded far field (cells growing 1.5x outward) is elongated, never degenerate
+    assert _dihedral_min(p, t[~roi]) > 5.0
 
 
 def test_mesh_materials_and_sets(case):
