@@ -20,9 +20,11 @@ def test_error_map_means_are_the_scores(convention, scale):
     field = scale * (t.inverse if convention == "inverse" else t.forward).astype(np.float64)
     eps = error_magnitude(t.forward, t.inverse, t.grid, field, convention)
     scores = score_field(t, field, convention)
+    # the map is the numpy composition; the scores come from the compiled kernels, which agree with it to
+    # 1e-6 mm (tests/solver/test_kernels.py): the same tolerance here
     for region, mask in t.regions("reference").items():
-        assert eps[mask].mean() == pytest.approx(scores[region]["eps_abs"]["mean"], rel=1e-12)
-        assert eps[mask].max() == pytest.approx(scores[region]["eps_abs"]["max"], rel=1e-12)
+        assert eps[mask].mean() == pytest.approx(scores[region]["eps_abs"]["mean"], rel=1e-9, abs=1e-6)
+        assert eps[mask].max() == pytest.approx(scores[region]["eps_abs"]["max"], rel=1e-9, abs=1e-6)
 
 
 def test_zero_field_error_is_the_true_motion_and_unscored_voxels_are_blank():
