@@ -248,7 +248,9 @@ def _threads_for(n_voxels: int):
 
 def score_compiled(truth, field: np.ndarray, convention: str, rel_floor_mm: float, stats_fn) -> dict:
     """:func:`solver.scoring.score_field` with the compiled kernels (same result to rounding)."""
-    with _threads_for(truth.grid.n_voxels):
+    from .kernels import LAUNCH_LOCK
+
+    with LAUNCH_LOCK, _threads_for(truth.grid.n_voxels):
         return _score_compiled(truth, field, convention, rel_floor_mm, stats_fn)
 
 

@@ -17,16 +17,29 @@ Compilation: ``cache=True`` writes the machine code beside this file (or under
 tiny grid, and the scoring workers call it at start so that the first submission is not slow.
 Threads: the per-voxel kernels use ``prange`` over z-slices (``NUMBA_NUM_THREADS``); the
 reductions are serial passes, so their sums do not depend on the number of threads.
+
+Threading layer: ``workqueue`` unless ``NUMBA_THREADING_LAYER`` says otherwise. numba's default on
+Linux is GNU OpenMP, which is not fork-safe: a process that forks after a parallel kernel ran (a
+Celery prefork pool after the warm-up, a scoring child, multiprocessing) has its child terminated
+("fork() called from a process already using GNU OpenMP"). ``workqueue`` survives a fork but not
+two threads launching kernels at once, so every launch goes through :data:`LAUNCH_LOCK`
+(:func:`solver.fastscore.score_compiled`, :func:`warm`). TBB would be both, but PyPI's ``tbb`` wheel
+puts ``libtbb`` where a venv's loader does not look.
 """
 from __future__ import annotations
 
 import logging
+import os
+import threading
 
 import numba
 import numpy as np
 from numba import prange
 
 log = logging.getLogger(__name__)
+if not os.environ.get("NUMBA_THREADING_LAYER"):
+    numba.config.THREADING_LAYER = "workqueue"  # fork-safe (module docstring); set before any launch
+LAUNCH_LOCK = threading.RLock()  # workqueue is not thread-safe: one launching thread at a time
 
 HIST_BITS = 12  # order statistics: 4096 bins over the float64 bits of the values' range ...
 N_BINS = 1 << HIST_BITS
@@ -283,6 +296,11 @@ def collect_bins(v, combo, wanted, offsets, lo, shift):
 def warm() -> None:
     """Compile (or load from the cache) every kernel for the dtypes the scorer passes (float32 and
     float64 fields, uint8 and int32 labels) on a tiny grid: call once at worker start."""
+    with LAUNCH_LOCK:
+        _warm()
+
+
+def _warm() -> None:
     rng = np.random.default_rng(0)
     f64 = rng.normal(0.0, 0.3, (3, 4, 5, 3))
     inv = np.eye(3)
