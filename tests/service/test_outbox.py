@@ -26,8 +26,10 @@ REDIS_URL = "redis://127.0.0.1:6379/7"
 DEAD_BROKER = "redis://127.0.0.1:1/0"
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def redis7():
+    """The real Redis under a queue and key prefix of this test's own: each test has a fresh database whose
+    submission ids start at 1 again, so a message another test left on a shared queue would name one of them."""
     import redis
 
     client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
