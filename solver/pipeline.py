@@ -185,7 +185,7 @@ def build_command(args) -> int:
 
     from solver.scene import Scene, SceneError
     try:
-        scene = Scene.load(args.scene)
+        scene = Scene.from_file(args.scene)
     except SceneError as exc:
         sys.stderr.write(f"error: {exc}\n")
         return 2

@@ -364,10 +364,8 @@ class Scene(_Model):
     @field_validator("solver", mode="before")
     @classmethod
     def _solver(cls, v):
-        try:
-            from .fem import SolverSettings
-        except ImportError:  # fem not merged yet: keep the dict as given
-            return dict(v or {})
+        from .fem import SolverSettings
+
         s = v if isinstance(v, SolverSettings) else SolverSettings.model_validate(v or {})
         return s.model_dump(mode="json")
 
@@ -382,7 +380,7 @@ class Scene(_Model):
     # -- files ------------------------------------------------------------
     @classmethod
     def from_file(cls, path: str | Path) -> "Scene":
-        """Read a YAML or JSON scene file (also reachable as ``Scene.load(path)``)."""
+        """Read a YAML or JSON scene file (``scene.load`` is the load field, so the reader has its own name)."""
         path = Path(path)
         try:
             text = path.read_text()
@@ -438,20 +436,3 @@ def format_errors(exc: ValidationError) -> str:
         lines.append(f"  {loc}: {e['msg']} (got {sval})")
     return "\n".join(lines)
 
-
-class _ClassOnly:
-    """``Scene.load(path)`` on the class; on an instance ``scene.load`` stays the load field."""
-
-    def __init__(self, func):
-        self.func = func
-
-    def __get__(self, obj, cls):
-        if obj is None:
-            return self.func.__get__(cls, type(cls))
-        try:
-            return obj.__dict__["load"]
-        except KeyError:
-            raise AttributeError("load") from None
-
-
-type.__setattr__(Scene, "load", _ClassOnly(Scene.from_file.__func__))

@@ -47,7 +47,7 @@ def written(tmp_path_factory):
 
 def test_labels_read_back_on_their_own_grid(written):
     d, grid, truth = written
-    sc = Scene.load(d / "scene.yaml")
+    sc = Scene.from_file(d / "scene.yaml")
     assert sc.anatomy.image_path is None
     a = build_anatomy(sc)
     assert not a.grid.mismatch(grid)                     # reversed axis and spacing kept, not the scene grid
@@ -61,7 +61,7 @@ def test_labels_read_back_on_their_own_grid(written):
 
 def test_image_is_synthesised_from_the_labels(written):
     d, _, truth = written
-    a = build_anatomy(Scene.load(d / "scene.yaml"))
+    a = build_anatomy(Scene.from_file(d / "scene.yaml"))
     assert a.params["image"] == "synthesised"
     med = lambda lid: float(np.median(a.image[a.labels == lid]))  # noqa: E731
     assert med(L.FAT) < -50 and 20 < med(L.PROSTATE) < 60 and med(L.BONE) > 200

@@ -17,7 +17,7 @@ def test_defaults_resolve_and_round_trip(tmp_path):
     assert Scene.model_validate(json.loads(json.dumps(d))) == s
     for ext in (".yaml", ".json"):
         p = s.save(tmp_path / f"scene{ext}")
-        assert Scene.load(p) == s
+        assert Scene.from_file(p) == s
     # paper materials
     assert (s.materials[3].E_kPa, s.materials[3].nu) == (40.0, 0.4)
     assert (s.materials[1].E_kPa, s.materials[1].nu) == (1.0, 0.35)
@@ -55,17 +55,17 @@ def test_scene_file_errors_are_clear(tmp_path):
     p = tmp_path / "bad.yaml"
     p.write_text("case_id: x\nload:\n  kind: pressure\n  scale: -1\n")
     with pytest.raises(SceneError) as e:
-        Scene.load(p)
+        Scene.from_file(p)
     msg = str(e.value)
     assert "bad.yaml" in msg and "load.pressure.scale" in msg and "-1" in msg
     p.write_text("case_id: [unclosed\n")
     with pytest.raises(SceneError, match="not valid YAML"):
-        Scene.load(p)
+        Scene.from_file(p)
     with pytest.raises(SceneError, match="cannot read"):
-        Scene.load(tmp_path / "missing.yaml")
+        Scene.from_file(tmp_path / "missing.yaml")
     p.write_text("- just\n- a list\n")
     with pytest.raises(SceneError, match="mapping"):
-        Scene.load(p)
+        Scene.from_file(p)
 
 
 def test_build_command_reports_an_invalid_scene(tmp_path, capsys):
