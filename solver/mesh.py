@@ -33,6 +33,7 @@ from scipy import ndimage, sparse
 
 from . import labels as L
 from .grid import Grid
+from .p1 import signed_volumes
 
 log = logging.getLogger(__name__)
 logging.getLogger("skfem.mesh.mesh").setLevel(logging.ERROR)  # its C_CONTIGUOUS notices
@@ -58,13 +59,6 @@ class PelvisMesh:
     @property
     def n_tets(self) -> int:
         return int(self.tets.shape[0])
-
-
-def _volumes(p: np.ndarray, t: np.ndarray) -> np.ndarray:
-    a = p[t[:, 1]] - p[t[:, 0]]
-    b = p[t[:, 2]] - p[t[:, 0]]
-    c = p[t[:, 3]] - p[t[:, 0]]
-    return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
 
 
 def _sample_nearest(vol: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -176,7 +170,7 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     rounds = 0
     while True:
         p, t = m.p.T, m.t.T
-        h = np.cbrt(6.0 * np.abs(_volumes(p, t)))
+        h = np.cbrt(6.0 * np.abs(signed_volumes(p, t)))
         big = h > fine_voxels * 1.001
         if not big.any():
             break
@@ -210,7 +204,7 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
     t_refine = time.perf_counter() - t0
     p_phys = grid.index_to_physical(p_idx)
-    vol = _volumes(p_phys, t_all)
+    vol = signed_volumes(p_phys, t_all)
     neg = vol < 0
     t_all[neg] = t_all[neg][:, [0, 2, 1, 3]]
     cen = p_idx[t_all].mean(axis=1)

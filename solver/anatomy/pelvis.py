@@ -102,14 +102,14 @@ def day2_anatomy(grid: Grid, seed: int, shape, day1, day2, image=None):
     from the FEM, so matching bladder and rectum with the FEM and comparing prostates is not circular.
     """
     pt, _ = draw_patient(seed, shape)
-    pt.sacrum_y0 = _sacrum_y0(seed, shape)
+    pt.sacrum_y0 = sacrum_y0(seed, shape)
     R, t, piv, info = day2_pose(pt, day1, day2)
     vol = synthetic_pelvis(grid, seed, shape, image, day2, prostate_pose=(R, t, piv))
     vol.params["day2_prostate_pose"] = {"R": R.tolist(), "t_mm": t.tolist(), "pivot_mm": piv.tolist(), **info}
     return vol, (R, t, piv)
 
 
-def _sacrum_y0(seed: int, shape) -> float:
+def sacrum_y0(seed: int, shape) -> float:
     """The sacrum position drawn for ``seed`` (same draw order as synthetic_pelvis)."""
     _, rng = draw_patient(seed, shape)
     _, lm = pelvic_bones(np.zeros((1, 3)), rng, np.ones(3))

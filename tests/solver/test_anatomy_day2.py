@@ -5,7 +5,7 @@ import pytest
 from solver import labels as L
 from solver.anatomy import build_anatomy, build_day2
 from solver.anatomy.organs import day2_pose
-from solver.anatomy.pelvis import _sacrum_y0, draw_patient
+from solver.anatomy.pelvis import sacrum_y0, draw_patient
 from solver.loads import surface_displacements
 from solver.matching import day2_load, day2_targets
 from solver.mesh import build_mesh
@@ -21,7 +21,7 @@ def _scene(load=None, seed=0):
 
 def _pose(day1, day2, seed=0):
     pt, _ = draw_patient(seed, ShapeParams())
-    pt.sacrum_y0 = _sacrum_y0(seed, ShapeParams())
+    pt.sacrum_y0 = sacrum_y0(seed, ShapeParams())
     return day2_pose(pt, day1, day2)
 
 

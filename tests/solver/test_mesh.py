@@ -5,7 +5,8 @@ import pytest
 from solver import labels as L
 from solver.anatomy import build_anatomy
 from solver.loads import boundary_conditions, dense_surface_points
-from solver.mesh import _volumes, build_mesh, refine_box
+from solver.mesh import build_mesh, refine_box
+from solver.p1 import signed_volumes
 from solver.scene import GridSpec, MeshSettings, Scene, SurfaceLoad
 
 GRID = GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0))
@@ -34,7 +35,7 @@ def test_box_mesh_is_conforming_graded_and_well_shaped(case):
     sc, anat, _ = case
     p, t, rounds = refine_box(anat.labels, anat.grid, sc.materials, sc.mesh, 1.0)
     assert rounds >= 3
-    assert (np.abs(_volumes(p, t)) > 1e-9).all()
+    assert (np.abs(signed_volumes(p, t)) > 1e-9).all()
     # conforming: every face is shared by two tets except on the box planes
     f = np.sort(t[:, [[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]]].reshape(-1, 3), axis=1)
     _, cnt = np.unique(f, axis=0, return_counts=True)
@@ -47,7 +48,7 @@ def test_box_mesh_is_conforming_graded_and_well_shaped(case):
         c = p[once][:, :, ax]
         on_plane |= np.all(np.isclose(c, lo[ax]), axis=1) | np.all(np.isclose(c, hi[ax]), axis=1)
     assert on_plane.all()
-    h = np.cbrt(6 * np.abs(_volumes(p, t)))
+    h = np.cbrt(6 * np.abs(signed_volumes(p, t)))
     assert h.max() >= 4 * h.min() - 1e-9                    # graded
     cen = p[t].mean(axis=1)
     roi = np.all((cen > -0.5) & (cen < np.asarray(anat.grid.size) - 0.5), axis=1)
@@ -60,7 +61,7 @@ def test_box_mesh_is_conforming_graded_and_well_shaped(case):
 
 def test_mesh_materials_and_sets(case):
     sc, anat, m = case
-    assert (_volumes(m.nodes, m.tets) > 0).all()
+    assert (signed_volumes(m.nodes, m.tets) > 0).all()
     assert not np.isin(m.material, (L.BONE, L.BLADDER_LUMEN, L.RECTUM_LUMEN, L.OUTSIDE)).any()
     assert set(np.unique(m.material)) >= {L.PROSTATE, L.BLADDER, L.RECTUM, L.SOFT_TISSUE}
     # fine tets lie inside one voxel, so their material is that voxel's label (staircase exact)
@@ -175,7 +176,7 @@ def test_subvoxel_level_refines_only_near_the_prostate(case):
     sc, anat, _ = case
     p1, t1, _ = refine_box(anat.labels, anat.grid, sc.materials, sc.mesh, 1.0)
     p2, t2, _ = refine_box(anat.labels, anat.grid, sc.materials, sc.mesh, 0.5)
-    h2 = np.cbrt(6.0 * np.abs(_volumes(p2, t2)))
+    h2 = np.cbrt(6.0 * np.abs(signed_volumes(p2, t2)))
     small = h2 < 0.9
     assert small.any() and t2.shape[0] > t1.shape[0]
     # every sub-voxel tet lies within the sub-voxel margin (plus its reach and the bisection closure) of the prostate
@@ -198,7 +199,7 @@ def test_subvoxel_level_refines_only_near_the_prostate(case):
     # subvoxel_margin_mm=None: a sub-voxel level refines every interface like any other level
     glob = sc.mesh.model_copy(update={"subvoxel_margin_mm": None})
     p3, t3, _ = refine_box(anat.labels, anat.grid, sc.materials, glob, 0.5)
-    small3 = np.cbrt(6.0 * np.abs(_volumes(p3, t3))) < 0.9
+    small3 = np.cbrt(6.0 * np.abs(signed_volumes(p3, t3))) < 0.9
     c3 = np.clip(np.rint(p3[t3[small3]].mean(axis=1)).astype(int), 0, np.array(anat.labels.shape[::-1]) - 1)
     assert d_pr[c3[:, 2], c3[:, 1], c3[:, 0]].max() > sc.mesh.subvoxel_margin_mm + 3 * sp
 
