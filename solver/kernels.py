@@ -1,5 +1,7 @@
 """Compiled (numba) kernels of the scorer: one pass per quantity instead of numpy temporaries.
 
+One module on purpose: the kernels share their inline helpers, and numba compiles them together.
+
 Each kernel reproduces a numpy path of :mod:`solver.fields` / :mod:`solver.scoring` exactly up to
 rounding (tests/solver/test_kernels.py compares them to 1e-6 mm):
 

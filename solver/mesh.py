@@ -1,5 +1,7 @@
 """Multi-material tetrahedral mesh from a label volume (synthetic or imported alike).
 
+One module on purpose: the box, its refinement and the material/set extraction are one route.
+
 Route: structured Kuhn (Freudenthal) tetrahedra of the grid's box at ``coarse_voxels``,
 refined by scikit-fem's longest-edge bisection (``MeshTet.refined(marked)``) wherever a
 tet lies near a material interface or near the prostate, until the cube edge there is

@@ -1,5 +1,7 @@
 """Scene: everything needed to build one case, bit for bit (DESIGN.md "Data flow").
 
+One module on purpose: the scene's pydantic models are one schema, and every default lives here.
+
 A scene is a pydantic model loadable from YAML or JSON. Every default lives in this
 module and nowhere else; the resolved scene (``scene.model_dump(mode="json")``) is
 what a bundle records in its ``scene`` attribute, so ``Scene.model_validate(recorded)``

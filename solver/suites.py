@@ -1,5 +1,7 @@
 """Named suites of cases (``physreg build-suite NAME``).
 
+One module on purpose: the suite definitions, their seeds and the build loop share the hidden split's keying.
+
 A suite ``NAME`` is a public training split; its hidden test split is its own suite
 ``NAME-test`` (the service hides a whole suite as soon as one of its cases is hidden, so the
 public split stays downloadable only if the two live apart). ``physreg build-suite NAME``

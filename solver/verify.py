@@ -1,5 +1,7 @@
 """``physreg verify``: physics verification of the FEM engine.
 
+One module on purpose: it is the table of checks that ``physreg verify`` runs and reports.
+
 Checks (each reports name, passed, figures):
 1. ``lame_sphere``: hollow sphere under internal pressure against Lame's solution, relative L2
    displacement error over refinement levels; observed rate >= 1.8 (log-log least squares of
