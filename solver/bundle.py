@@ -56,6 +56,7 @@ class CaseBundle:
     suite_secret: str | None = field(default=None, repr=False)
 
     def validate(self) -> None:
+        """Raise BundleError unless arrays are (Z, Y, X) or (Z, Y, X, 3), tets (M, 4)/(M, 10), the P1 field unfolded."""
         s = self.grid.shape
         checks = {
             "reference/image": (self.reference_image, s), "reference/labels": (self.reference_labels, s),
@@ -174,53 +175,65 @@ class BundleReader:
         self.close()
 
     def close(self):
+        """Close the underlying HDF5 file."""
         self._f.close()
 
     @property
     def case_id(self) -> str:
+        """The case id stored in the file's attributes."""
         return str(self._f.attrs["case_id"])
 
     @property
     def suite(self) -> str:
+        """The name of the suite the case belongs to."""
         return str(self._f.attrs["suite"])
 
     @property
     def solver_version(self) -> str:
+        """The solver version that wrote the case (empty string if not recorded)."""
         return str(self._f.attrs.get("solver_version", ""))
 
     @property
     def scene(self) -> dict:
+        """The resolved scene (dict) the case was simulated from."""
         return json.loads(self._f.attrs["scene"])
 
     @property
     def stats(self) -> dict:
+        """The simulation statistics recorded with the case (dict)."""
         return json.loads(self._f.attrs["stats"])
 
     @property
     def grid(self) -> Grid:
+        """The case's image Grid (size, spacing in mm, origin in mm, direction)."""
         g = self._f["grid"].attrs
         return Grid(size=tuple(g["size"]), spacing=tuple(g["spacing"]), origin=tuple(g["origin"]),
                     direction=tuple(g["direction"]))
 
     @property
     def labels_table(self) -> dict[int, str]:
+        """Label id -> tissue name of the reference label map."""
         return {int(k): v for k, v in json.loads(self._f["reference/labels"].attrs["labels"]).items()}
 
     @property
     def material_table(self) -> dict:
+        """The mesh material table (dict), empty if the case has no mesh."""
         if "mesh/material" not in self._f:
             return {}
         return json.loads(self._f["mesh/material"].attrs["table"])
 
     def has(self, name: str) -> bool:
+        """Whether the file holds a dataset at ``name`` (e.g. ``"mesh/nodes"``)."""
         return name in self._f
 
     def array(self, name: str) -> np.ndarray:
+        """The dataset ``name`` read as a numpy array; BundleError if it is absent."""
         if name not in self._f:
             raise BundleError(f"{self.path.name} has no dataset {name}")
         return self._f[name][()]
 
     def load(self) -> CaseBundle:
+        """Read the whole case into a CaseBundle (images, labels, truth fields in mm, mesh if present)."""
         a = self.array
         mesh = self.has("mesh/nodes")
         return CaseBundle(
@@ -255,6 +268,7 @@ def _attr_str(v) -> str | None:
 
 
 def read_bundle(path: str | os.PathLike) -> CaseBundle:
+    """Read the case bundle at ``path`` into a CaseBundle."""
     with BundleReader(path) as r:
         return r.load()
 

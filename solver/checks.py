@@ -12,4 +12,5 @@ class Check:
     figures: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        """The check as a JSON-ready dict: name, passed, figures."""
         return {"name": self.name, "passed": bool(self.passed), "figures": self.figures}

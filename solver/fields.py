@@ -18,6 +18,7 @@ log = logging.getLogger(__name__)
 
 
 def check_field(field: np.ndarray, grid: Grid, name: str = "field") -> None:
+    """Raise ValueError unless ``field`` has shape (Z, Y, X, 3) on ``grid``."""
     expected = grid.shape + (3,)
     if field.shape != expected:
         raise ValueError(f"{name} has shape {field.shape}, expected {expected} (Z, Y, X, 3)")
@@ -105,6 +106,7 @@ def composition_residual(first: np.ndarray, first_grid: Grid, second: np.ndarray
 
 
 def norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis: (..., 3) -> (...), in the input's units."""
     return np.sqrt(np.einsum("...i,...i->...", v, v))
 
 
@@ -145,6 +147,7 @@ def voxel_to_mm(field: np.ndarray, grid: Grid) -> np.ndarray:
 
 
 def mm_to_voxel(field: np.ndarray, grid: Grid) -> np.ndarray:
+    """Convert a vector field (..., 3) from mm to voxel index units (i, j, k) on ``grid``."""
     return np.asarray(field, dtype=np.float64) @ np.linalg.inv(grid.index_to_physical_matrix).T
 
 

@@ -40,10 +40,12 @@ class Grid:
 
     @property
     def n_voxels(self) -> int:
+        """Number of voxels, the product of ``size``."""
         return int(np.prod(self.size))
 
     @property
     def direction_matrix(self) -> np.ndarray:
+        """The direction cosines as a (3, 3) matrix."""
         return np.asarray(self.direction, dtype=np.float64).reshape(3, 3)
 
     @property
@@ -117,23 +119,28 @@ class Grid:
         return out
 
     def to_dict(self) -> dict:
+        """The grid as a JSON-ready dict: size, spacing (mm), origin (mm), direction."""
         return {"size": list(self.size), "spacing": list(self.spacing),
                 "origin": list(self.origin), "direction": list(self.direction)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Grid":
+        """A Grid from the dict written by ``to_dict``."""
         return cls(size=d["size"], spacing=d["spacing"], origin=d["origin"], direction=d["direction"])
 
     def to_json(self) -> str:
+        """The grid as a JSON string (see ``to_dict``)."""
         return json.dumps(self.to_dict())
 
     # -- SimpleITK bridge -----------------------------------------------------
     @classmethod
     def from_sitk(cls, image) -> "Grid":
+        """The Grid of a SimpleITK image (size, spacing and origin in mm, direction)."""
         return cls(size=image.GetSize(), spacing=image.GetSpacing(),
                    origin=image.GetOrigin(), direction=image.GetDirection())
 
     def apply_to_sitk(self, image):
+        """Set this grid's spacing, origin and direction on a SimpleITK image and return it."""
         image.SetSpacing(self.spacing)
         image.SetOrigin(self.origin)
         image.SetDirection(self.direction)

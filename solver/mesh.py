@@ -54,10 +54,12 @@ class PelvisMesh:
 
     @property
     def n_nodes(self) -> int:
+        """Number of mesh nodes, N of ``nodes`` (N, 3)."""
         return int(self.nodes.shape[0])
 
     @property
     def n_tets(self) -> int:
+        """Number of tetrahedra, M of ``tets`` (M, 4)."""
         return int(self.tets.shape[0])
 
 
@@ -81,6 +83,7 @@ def material_classes(labels: np.ndarray, materials: dict) -> np.ndarray:
 
 
 def interface_voxels(cls: np.ndarray) -> np.ndarray:
+    """Boolean (Z, Y, X) mask of voxels with a face neighbour of a different class in ``cls`` (Z, Y, X)."""
     out = np.zeros(cls.shape, bool)
     for ax in range(3):
         d = np.diff(cls, axis=ax) != 0

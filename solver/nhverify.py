@@ -80,6 +80,7 @@ def sphere_level(n: int, s: NeoHookeanSphere, exact) -> dict:
 
 
 def sphere(quick: bool) -> dict:
+    """Neo-Hookean thick sphere under follower pressure (kPa): L2 error per level, fitted rate and pass flag."""
     s = NeoHookeanSphere()
     exact = s.displacement_function()
     rows = [sphere_level(n, s, exact) for n in (NH_QUICK_LEVELS if quick else NH_FULL_LEVELS)]

@@ -101,10 +101,12 @@ class GridSpec(_Model):
         return self
 
     def to_grid(self) -> Grid:
+        """This spec as a solver Grid."""
         return Grid(size=self.size, spacing=self.spacing, origin=self.origin, direction=self.direction)
 
     @classmethod
     def from_grid(cls, g: Grid) -> "GridSpec":
+        """A GridSpec from a solver Grid."""
         return cls(size=g.size, spacing=g.spacing, origin=g.origin, direction=g.direction)
 
 
@@ -313,6 +315,7 @@ def default_hu() -> dict[int, float]:
 
 
 def default_texture_gain() -> dict[int, float]:
+    """Texture gain per canonical label from ``solver.labels.TISSUES`` (labels with gain 1 left out)."""
     return {lid: t.texture_gain for lid, t in L.TISSUES.items() if t.texture_gain != 1.0}
 
 
@@ -370,6 +373,7 @@ class Scene(_Model):
         return s.model_dump(mode="json")
 
     def solver_settings(self):
+        """The scene's ``solver`` section as a ``solver.fem.SolverSettings``."""
         from .fem import SolverSettings
         return SolverSettings.model_validate(self.solver)
 
@@ -414,6 +418,7 @@ class Scene(_Model):
         return scene
 
     def save(self, path: str | Path) -> Path:
+        """Write the resolved scene to ``path`` (JSON if the suffix is .json, else YAML) and return the path."""
         path = Path(path)
         data = self.resolved()
         if path.suffix.lower() == ".json":

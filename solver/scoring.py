@@ -80,6 +80,7 @@ class CaseTruth:
 
     @classmethod
     def from_bundle(cls, reader) -> "CaseTruth":
+        """The truth of a case (grid, forward and inverse fields in mm, valid mask, labels) from a BundleReader."""
         return cls(grid=reader.grid, forward=reader.array("truth/forward"), inverse=reader.array("truth/inverse"),
                    valid=reader.array("truth/valid").astype(bool),
                    reference_labels=reader.array("reference/labels"),
@@ -246,6 +247,7 @@ def summarize_self_score(scores: dict) -> dict:
 
 
 def truth_self_score(truth: CaseTruth) -> dict:
+    """Score the truth's own inverse field against itself: mean, p95 and max of ε (mm) per region."""
     return summarize_self_score(score_field(truth, truth.inverse, "inverse"))
 
 

@@ -191,6 +191,7 @@ def field_correlation(a: np.ndarray, a_valid: np.ndarray, b: np.ndarray, b_valid
 
 
 def default_out_dir() -> Path:
+    """Where cases are written: ``$PHYSREG_DATA_DIR/cases`` (``./data/cases`` if unset)."""
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 
 

@@ -107,6 +107,7 @@ def lame_level_p2(n: int, sphere: LameSphere) -> dict:
 
 
 def lame_series(levels, nu: float) -> dict:
+    """Lamé sphere at Poisson ratio ``nu`` over mesh ``levels``: L2 error per level and fitted rate."""
     sphere = LameSphere(nu=nu)
     rows = [lame_level(n, sphere) for n in levels]
     rate = fitted_rate([r["dof"] for r in rows], [r["l2_rel"] for r in rows])
@@ -115,6 +116,7 @@ def lame_series(levels, nu: float) -> dict:
 
 
 def lame_check(quick: bool) -> Check:
+    """The Lamé sphere convergence check (nu 0.3 enforced; 0.4 and the 0.49 locking case with P2 reported)."""
     levels = QUICK_LEVELS if quick else FULL_LEVELS
     main = lame_series(levels, 0.3)
     prostate = lame_series(levels, 0.4)
@@ -164,6 +166,7 @@ def patch_check(seed: int = 0) -> Check:
 
 
 def experiment_checks(quick: bool, pelvis_plot: str | None = None) -> list[Check]:
+    """The solver.experiments checks (verification experiment, pelvis convergence); a missing or crashing one fails."""
     try:
         from solver import experiments
     except ImportError as exc:
@@ -202,6 +205,7 @@ def nonlinear_checks(quick: bool) -> list[Check]:
 
 
 def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = None) -> list[Check]:
+    """All verification checks: Lamé, patch, neo-Hookean and, if ``experiments``, the experiments and truth checks."""
     checks = [lame_check(quick), patch_check()] + nonlinear_checks(quick)
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
@@ -211,6 +215,7 @@ def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = 
 
 
 def plot_lame(check: Check, path: str) -> None:
+    """Plot the Lamé check's L2 error against DOF (nu 0.3 and 0.4) to the PNG at ``path``."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -269,6 +274,7 @@ def _summary_line(c: Check) -> str:
 
 
 def verify_command(args) -> int:
+    """The ``physreg verify`` command: run the checks, print or write JSON, optional charts; exit code 0 if all pass."""
     quick = bool(getattr(args, "quick", False))
     t = time.perf_counter()
     plot = getattr(args, "plot", None)
