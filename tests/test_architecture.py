@@ -21,8 +21,7 @@ from scipy.sparse.csgraph import connected_components
 
 REPO = Path(__file__).resolve().parent.parent
 PACKAGES = ("physreg", "solver", "service", "benchmarks")
-# solver/ is not in the docstring rule yet: it still has public functions without one (issue 11).
-DOCSTRING_PACKAGES = ("physreg", "service", "benchmarks")
+DOCSTRING_PACKAGES = ("physreg", "solver", "service", "benchmarks")
 
 
 def _lint_imports(cwd: Path, env_path: str) -> subprocess.CompletedProcess:
