@@ -202,31 +202,15 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
 _FACE_IDX = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]])  # outward for a positive tet
 
 
-def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
-               box_margin_mm: float | None = None) -> PelvisMesh:
-    """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc)."""
-    t0 = time.perf_counter()
-    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
-    t_refine = time.perf_counter() - t0
-    p_phys = grid.index_to_physical(p_idx)
-    vol = signed_volumes(p_phys, t_all)
-    neg = vol < 0
-    t_all[neg] = t_all[neg][:, [0, 2, 1, 3]]
-    cen = p_idx[t_all].mean(axis=1)
-    mat_all = _sample_nearest(labels, cen).astype(np.uint8)
-    role = {lid: (materials[lid].role if lid in materials else "elastic") for lid in range(256)}
-    role_arr = np.array([role[int(v)] for v in range(256)])
-    elastic = role_arr[mat_all] == "elastic"
-
-    # faces: unique keys, up to two tets each
+def _face_partners(t_all: np.ndarray):
+    """Faces of every tet (4M,3) oriented outward, their owner tet (4M,) and the tet across each (-1: box)."""
     M = t_all.shape[0]
-    fl = t_all[:, _FACE_IDX].reshape(-1, 3)               # oriented outward of their tet
+    fl = t_all[:, _FACE_IDX].reshape(-1, 3)
     owner = np.repeat(np.arange(M), 4)
     key = np.sort(fl, axis=1)
     _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
     inv = inv.ravel()
     order = np.argsort(inv, kind="stable")
-    # partner tet of each face (-1 on the box boundary)
     partner = np.full(fl.shape[0], -1, dtype=np.int64)
     first = np.concatenate([[0], np.cumsum(cnt)[:-1]])
     two = cnt == 2
@@ -234,34 +218,26 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     b = order[first[two] + 1]
     partner[a] = owner[b]
     partner[b] = owner[a]
+    return fl, owner, partner
 
-    # keep elastic tets connected to a fixed boundary (bone or box)
+
+def _anchored(elastic, t_all, n_nodes: int, fl, owner, partner, mat_all, role_arr) -> np.ndarray:
+    """The elastic tets (M,) bool in pieces connected to a fixed boundary (bone or the box faces)."""
     keep = elastic.copy()
     fixed_face = keep[owner] & ((partner < 0) | ((partner >= 0) & (role_arr[mat_all[np.maximum(partner, 0)]] == "rigid")))
-    n_all = p_idx.shape[0]
+    M = t_all.shape[0]
     kt = np.nonzero(keep)[0]
-    inc = sparse.csr_matrix((np.ones(kt.size * 4), (np.repeat(kt, 4), t_all[kt].ravel())), shape=(M, n_all))
+    inc = sparse.csr_matrix((np.ones(kt.size * 4), (np.repeat(kt, 4), t_all[kt].ravel())), shape=(M, n_nodes))
     adj = (inc.T @ inc).tocsr()
     ncomp, comp = sparse.csgraph.connected_components(adj, directed=False)
     anchored = np.zeros(ncomp, bool)
     anchored[comp[np.unique(fl[fixed_face].ravel())]] = True
-    keep &= anchored[comp[t_all[:, 0]]]
-    dropped = int(elastic.sum() - keep.sum())
-    if dropped:
-        log.info("dropped %d elastic tets in pieces not anchored to bone or the ROI boundary", dropped)
+    return keep & anchored[comp[t_all[:, 0]]]
 
-    # compress nodes
-    used = np.zeros(n_all, bool)
-    used[t_all[keep].ravel()] = True
-    new_id = np.full(n_all, -1, dtype=np.int64)
-    new_id[used] = np.arange(used.sum())
-    tets = new_id[t_all[keep]].astype(np.int32)
-    material = mat_all[keep]
-    n_idx = np.asarray(grid.size, float)
-    in_roi = np.all((cen[keep] > -0.5) & (cen[keep] < n_idx - 0.5), axis=1)
-    nodes = p_phys[used]
 
-    # boundary faces of the kept mesh and what lies beyond them
+def _surface_sets(keep, new_id, used, p_idx, grid: Grid, fl, owner, partner, mat_all, role: dict,
+                  nodes, tets, material):
+    """Node sets (box, bone, organ surfaces, prostate) and lumen faces of the kept mesh."""
     kf = keep[owner] & ((partner < 0) | ~keep[np.maximum(partner, 0)])
     beyond = np.where(partner[kf] >= 0, mat_all[np.maximum(partner[kf], 0)].astype(np.int64), -1)
     bf = new_id[fl[kf]]
@@ -288,11 +264,48 @@ def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     on_prost = np.zeros(nodes.shape[0], bool)
     on_prost[tets[material == L.PROSTATE].ravel()] = True
     sets["prostate"] = np.nonzero(on_prost)[0]
-    sets = {k: v.astype(np.int32) for k, v in sets.items()}
+    return {k: v.astype(np.int32) for k, v in sets.items()}, faces
+
+
+def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
+               box_margin_mm: float | None = None) -> PelvisMesh:
+    """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc)."""
+    t0 = time.perf_counter()
+    p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
+    t_refine = time.perf_counter() - t0
+    p_phys = grid.index_to_physical(p_idx)
+    vol = signed_volumes(p_phys, t_all)
+    neg = vol < 0
+    t_all[neg] = t_all[neg][:, [0, 2, 1, 3]]
+    cen = p_idx[t_all].mean(axis=1)
+    mat_all = _sample_nearest(labels, cen).astype(np.uint8)
+    role = {lid: (materials[lid].role if lid in materials else "elastic") for lid in range(256)}
+    role_arr = np.array([role[int(v)] for v in range(256)])
+    elastic = role_arr[mat_all] == "elastic"
+
+    fl, owner, partner = _face_partners(t_all)
+    n_all = p_idx.shape[0]
+    keep = _anchored(elastic, t_all, n_all, fl, owner, partner, mat_all, role_arr)
+    dropped = int(elastic.sum() - keep.sum())
+    if dropped:
+        log.info("dropped %d elastic tets in pieces not anchored to bone or the ROI boundary", dropped)
+
+    # compress nodes
+    used = np.zeros(n_all, bool)
+    used[t_all[keep].ravel()] = True
+    new_id = np.full(n_all, -1, dtype=np.int64)
+    new_id[used] = np.arange(used.sum())
+    tets = new_id[t_all[keep]].astype(np.int32)
+    material = mat_all[keep]
+    n_idx = np.asarray(grid.size, float)
+    in_roi = np.all((cen[keep] > -0.5) & (cen[keep] < n_idx - 0.5), axis=1)
+    nodes = p_phys[used]
+    sets, faces = _surface_sets(keep, new_id, used, p_idx, grid, fl, owner, partner, mat_all, role,
+                                nodes, tets, material)
 
     info = {"fine_voxels": float(fine_voxels), "coarse_voxels": int(settings.coarse_voxels),
             "refine_rounds": rounds, "n_nodes": int(nodes.shape[0]), "n_tets": int(tets.shape[0]),
-            "n_tets_box": int(M), "dropped_unanchored_tets": dropped,
+            "n_tets_box": int(t_all.shape[0]), "dropped_unanchored_tets": dropped,
             "box_margin_mm": box_margin(settings, box_margin_mm),
             "box_mm": [p_phys.min(axis=0).tolist(), p_phys.max(axis=0).tolist()],
             "h_fine_mm": float(fine_voxels * min(grid.spacing)),
