@@ -54,7 +54,7 @@ def _posed(pts: np.ndarray, pose: dict) -> np.ndarray:
 
 
 def _mechanics(sol) -> dict:
-    """Folds and strain of a linear solution: min det F, folded tets, volume p99 principal strain, a warning."""
+    """Folds and strain of a solution: min det F, folded tets, volume p99 principal strain, a warning."""
     from solver.casestats import element_strain, volume_percentile
     from solver.meshcheck import min_jacobian
 
@@ -64,8 +64,8 @@ def _mechanics(sol) -> dict:
     folded = int((detj <= 0).sum())
     return {"min_det_jacobian": float(detj.min()), "n_folded": folded,
             "p99_principal_strain": volume_percentile(strain, sol.mesh.nodes, roi, 0.99), "folded": bool(folded),
-            "warnings": ([f"linear model folds {folded} tets (min det F {float(detj.min()):.3f}); the "
-                          "large-deformation model is needed for this load"] if folded else [])}
+            "warnings": ([f"the field folds {folded} tets (min det F {float(detj.min()):.3f}): it is no "
+                          "evidence"] if folded else [])}
 
 
 def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None = None) -> dict:
@@ -76,12 +76,15 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     prostate surface distance to its day-2 position is reported before and after.
 
     Passed if the distance before is >= 4 mm and drops by >= 50 % (paper: 4.4 -> 1.7 mm). The 2 mm
-    pelvis-v1 grid in both modes; the mesh is 4 mm at interfaces (quick) or 2 mm (full), linear model.
+    pelvis-v1 grid in both modes; the mesh is 4 mm at interfaces (quick) or 2 mm (full); the model is the
+    one the builder would choose (solver.modelswitch: neo-Hookean where the linear field folds or strains
+    too much), and a folded field fails the check.
     """
     from solver.anatomy import build_day2
     from solver.anatomy.report import prostate_contrast
-    from solver.levels import solve_level
+    from solver.levels import lame_per_element, solve_level
     from solver.matching import day2_load
+    from solver.modelswitch import apply_model
 
     t0 = time.perf_counter()
     load = day2_load(None, day2) if day2 is not None else MatchLoad()
@@ -92,6 +95,8 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     pose = d2.params["day2_prostate_pose"]
     fine = 2.0 if quick else 1.0
     sol = solve_level(scene, anat, fine, target_labels=d2.labels)
+    # the model the case needs, as the builder chooses it: a folded linear field is no evidence
+    sol, model = apply_model(sol, *lame_per_element(sol.mesh, scene.materials), scene.solver_settings())
     grid = anat.grid
     prost = anat.labels == L.PROSTATE
     pts = dense_surface_points(prost, grid, sub=2)
@@ -101,10 +106,12 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
     before, after = tree.query(pts)[0], tree.query(moved)[0]
     b, a = _dist_stats(before), _dist_stats(after)
     reduction = 1.0 - a["mean_mm"] / b["mean_mm"] if b["mean_mm"] > 0 else 0.0
+    mech = _mechanics(sol)
     res = {
         "name": "paper 3.1 verification (generator day 2, no inverse crime)",
         "quick": quick, "voxel_mm": float(grid.spacing[0]), "h_mm": fine * float(grid.spacing[0]),
-        "dof": 3 * sol.mesh.n_nodes, "model": "linear", "load": load.model_dump(),
+        "dof": 3 * sol.mesh.n_nodes, "model": model["model"], "model_reason": model["model_reason"],
+        "load": load.model_dump(),
         "day1_filling": scene.anatomy.filling.model_dump(), "day2_prostate_pose": pose,
         "generator_prostate_motion_mm": _dist_stats(np.linalg.norm(_posed(pts, pose) - pts, axis=1)),
         "fem_prostate_motion_mm": _dist_stats(np.linalg.norm(moved - pts, axis=1)),
@@ -113,9 +120,10 @@ def verification_experiment(quick: bool = True, seed: int = 0, day2: dict | None
         "required": {"before_mm": REQUIRED_BEFORE_MM, "reduction": REQUIRED_REDUCTION},
         "paper_cm": {"before": {"mean": PAPER_BEFORE_CM[0], "std": PAPER_BEFORE_CM[1]},
                      "after": {"mean": PAPER_AFTER_CM[0], "std": PAPER_AFTER_CM[1]}},
-        **_mechanics(sol),
+        **mech,
         "matching": sol.bc.info, "anatomy_contrast": prostate_contrast(anat.labels, anat.image),
-        "passed": bool(b["mean_mm"] >= REQUIRED_BEFORE_MM and reduction >= REQUIRED_REDUCTION),
+        "passed": bool(b["mean_mm"] >= REQUIRED_BEFORE_MM and reduction >= REQUIRED_REDUCTION
+                       and not mech["folded"]),
         "time_s": time.perf_counter() - t0,
     }
     log.info("verification: prostate surface distance %.2f -> %.2f mm (paper 4.4 -> 1.7 mm), min det F %.3f, %s",
