@@ -29,7 +29,7 @@ USER 10001:10001
 VOLUME ["/data"]
 EXPOSE 8000
 # Liveness through the entry point's stdlib urllib probe (slim has no curl). The start period covers the
-# demo suite that the API builds on a first start with an empty volume (about 11 minutes on 2 cores).
-HEALTHCHECK --interval=30s --timeout=5s --start-period=15m --retries=3 CMD ["/app/docker/entrypoint.sh", "healthcheck"]
+# demo suite that the API builds on a first start with an empty volume (20 to 30 minutes on 2 cores).
+HEALTHCHECK --interval=30s --timeout=5s --start-period=40m --retries=3 CMD ["/app/docker/entrypoint.sh", "healthcheck"]
 ENTRYPOINT ["/app/docker/entrypoint.sh"]
 CMD ["api"]
