@@ -19,9 +19,16 @@ TINY = suites.SuiteSpec(grid=GridSpec(size=(40, 30, 36), spacing=(4.0, 4.0, 4.0)
                         n_train=1, n_test=1, ladder=())
 
 
+# exp1 as the parametric surface load, not the day-2 match: on this small ROI a drawn hidden anatomy can hold
+# a tet whose four nodes all lie on matched surfaces, which every match draw folds, and the build of that case
+# then fails (seen once in a full run; issue 6 note). These tests are about the secret, not the load kind.
+NO_MATCH = ("solver.load_draws.match_available", lambda: False)
+
+
 @pytest.fixture(autouse=True)
 def tiny_suite(monkeypatch):
     monkeypatch.setitem(suites.SUITES, "tiny", TINY)
+    monkeypatch.setattr(*NO_MATCH)
     monkeypatch.delenv(suites.SECRET_ENV, raising=False)
 
 
@@ -30,6 +37,7 @@ def built(tmp_path_factory):
     """(out dir, build result, log text) of the tiny suite built with a freshly drawn secret."""
     mp = pytest.MonkeyPatch()
     mp.setitem(suites.SUITES, "tiny", TINY)
+    mp.setattr(*NO_MATCH)
     mp.delenv(suites.SECRET_ENV, raising=False)
     out = tmp_path_factory.mktemp("cases")
     records = []
