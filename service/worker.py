@@ -101,8 +101,12 @@ class LeaseSweeper:
         held = self._backlog() if self._backlog is not None else None
         if held is None:
             return True
-        with self.factory() as s:
-            queued = s.scalar(select(func.count()).select_from(Submission).where(Submission.status == "queued"))
+        try:
+            with self.factory() as s:
+                queued = s.scalar(select(func.count()).select_from(Submission).where(Submission.status == "queued"))
+        except Exception:  # noqa: BLE001 - database down at start: the sweep fails too and is retried in full
+            log.warning("could not count queued submissions; the next sweep republishes every queued row")
+            return True
         if held >= queued:
             log.info("start-up sweep: the broker holds %d message(s) for %d queued row(s); none republished",
                      held, queued)
