@@ -316,3 +316,18 @@ def run_physreg(env: dict, *args: str, check: bool = True) -> subprocess.Complet
     """``python -m physreg ARGS`` from the repo root with ``env``; its completed process (text output)."""
     return subprocess.run([sys.executable, "-m", "physreg", *args], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=300, check=check)
+
+
+def redis_client(url: str = REDIS_URL):
+    """A client of the real Redis at ``url``: skips the test without it, fails it under CI."""
+    import pytest
+    import redis
+
+    client = redis.Redis.from_url(url, socket_connect_timeout=2)
+    try:
+        client.ping()
+    except Exception as exc:  # noqa: BLE001
+        if os.environ.get("CI"):
+            pytest.fail(f"Redis not reachable at {url}: {exc}")
+        pytest.skip(f"Redis not reachable at {url}: {exc}")
+    return client

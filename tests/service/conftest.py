@@ -22,7 +22,7 @@ import pytest
 
 from service.config import Settings
 from service.db import make_engine, make_session_factory, migrate
-from tests.factories import LEASE_S, PG_HOST, PG_USERS, REDIS_URL, Api, make_settings, new_team, pg_admin_url, pg_exec
+from tests.factories import redis_client, LEASE_S, PG_HOST, PG_USERS, REDIS_URL, Api, make_settings, new_team, pg_admin_url, pg_exec
 
 @dataclass
 class Backend:
@@ -172,15 +172,7 @@ def api(db, settings):
 @pytest.fixture(scope="module")
 def redis_env():
     """The real Redis with a queue and key prefix of this module's own (skipped without Redis, failed under CI)."""
-    import redis
-
-    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-    try:
-        client.ping()
-    except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
-        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
+    client = redis_client()
     tag = f"physreg-test-{uuid.uuid4().hex[:10]}"
     env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_CELERY_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
            "PHYSREG_LEASE_S": str(LEASE_S), "PHYSREG_SWEEP_INTERVAL_S": "0.5",

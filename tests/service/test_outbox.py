@@ -19,7 +19,7 @@ from sqlalchemy import func, select, update
 from service import crud, outbox
 from service.models import OutboxEntry, Score, Submission
 
-from tests.factories import Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
+from tests.factories import redis_client, Api, add_submission, make_settings, new_team, register, truth_inverse, wait_for, write_case
 from tests.factories import REPO, celery_worker
 
 REDIS_URL = "redis://127.0.0.1:6379/7"
@@ -30,15 +30,7 @@ DEAD_BROKER = "redis://127.0.0.1:1/0"
 def redis7():
     """The real Redis under a queue and key prefix of this test's own: each test has a fresh database whose
     submission ids start at 1 again, so a message another test left on a shared queue would name one of them."""
-    import redis
-
-    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-    try:
-        client.ping()
-    except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
-        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
+    client = redis_client(REDIS_URL)
     tag = f"physreg-outbox-{uuid.uuid4().hex[:10]}"
     env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_CELERY_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
            "PHYSREG_SWEEP_INTERVAL_S": "0.5", "PHYSREG_CELERY_RESTORE_INTERVAL_S": "0.2",

@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.factories import redis_client
+
 from solver import suites
 from solver.bundle import BundleReader
 from solver.scene import GridSpec, MeshSettings
@@ -35,15 +37,7 @@ VT_S = 30.0  # visibility timeout: the killed worker's unacked case goes to the 
 
 @pytest.fixture()
 def broker(monkeypatch):
-    import redis
-
-    client = redis.Redis.from_url(REDIS_URL, socket_connect_timeout=2)
-    try:
-        client.ping()
-    except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            pytest.fail(f"Redis not reachable at {REDIS_URL}: {exc}")
-        pytest.skip(f"Redis not reachable at {REDIS_URL}: {exc}")
+    client = redis_client(REDIS_URL)
     tag = f"physreg-build-test-{uuid.uuid4().hex[:10]}"
     env = {"PHYSREG_BROKER_URL": REDIS_URL, "PHYSREG_BUILD_QUEUE": tag, "PHYSREG_CELERY_KEY_PREFIX": tag + ":",
            "PHYSREG_BUILD_VISIBILITY_TIMEOUT_S": str(VT_S), "PHYSREG_CELERY_RESTORE_INTERVAL_S": "1"}
