@@ -29,6 +29,7 @@ import functools
 import logging
 import os
 import random
+import threading
 from dataclasses import dataclass
 from datetime import timedelta
 
@@ -120,9 +121,21 @@ class Runtime:
 _broker_conf: tuple | None = None  # the broker configuration the app's connections were made with
 
 
-@functools.lru_cache(maxsize=1)
+_RUNTIME_LOCK = threading.Lock()
+
+
 def runtime() -> Runtime:
-    """Settings, Celery settings and a DB session factory of this process, built once from the environment."""
+    """Settings, Celery settings and a DB session factory of this process, built once from the environment.
+
+    Thread-safe: two threads that publish first at once (an API's dispatcher and a request, a worker's
+    sweeper and a task) must not both configure the app, or the second drops the connections the first
+    is publishing on (``'NoneType' object has no attribute 'transport_options'``)."""
+    with _RUNTIME_LOCK:
+        return _build_runtime()
+
+
+@functools.lru_cache(maxsize=1)
+def _build_runtime() -> Runtime:
     from service.config import Settings
     from service.db import make_engine, make_session_factory
 
@@ -136,6 +149,10 @@ def runtime() -> Runtime:
             _drop_connections(app)
         _broker_conf = conf
     return Runtime(settings, cs, make_session_factory(make_engine(settings.database_url)), os.getpid())
+
+
+runtime.cache_clear = _build_runtime.cache_clear  # type: ignore[attr-defined]  # tests and forked children
+runtime.cache_info = _build_runtime.cache_info  # type: ignore[attr-defined]
 
 
 @worker_process_init.connect

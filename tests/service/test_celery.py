@@ -194,3 +194,36 @@ def test_start_up_sweep_republishes_only_what_the_broker_lost(fresh_db, data_dir
     published.clear()
     LeaseSweeper(factory, settings, published.append).start_with_full_sweep(lambda: None).stop()
     assert sorted(published) == sorted(sids)  # unknown queue length: republish, duplicates are no-ops
+
+
+def test_first_publishes_from_many_threads_configure_the_app_once(fresh_db, data_dir, redis_env):
+    """Threads that publish first at once (a dispatcher and a request; a sweeper and a task) share one runtime:
+    a second configuration would drop the connections the first is publishing on. Five rounds of eight threads
+    (one round alone caught the unlocked race about one time in four)."""
+    import threading
+
+    from service.tasks import app, enqueue_celery, runtime
+    from service.worker import broker_queue_length
+
+    url, factory = fresh_db
+    case = write_case(data_dir)
+    register(factory, case)
+    settings = _settings(data_dir, url, redis_env)
+    sids = [add_submission(factory, settings, "affine-1", truth_inverse(case), method=f"m{i}") for i in range(8)]
+    for _ in range(5):
+        before = broker_queue_length(app, runtime().celery.queue)
+        runtime.cache_clear()
+        barrier, seen, ok = threading.Barrier(len(sids)), [], []
+
+        def first_publish(sid):
+            barrier.wait()
+            seen.append(runtime())
+            ok.append(enqueue_celery(sid))
+
+        threads = [threading.Thread(target=first_publish, args=(sid,)) for sid in sids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert len({id(r) for r in seen}) == 1 and ok == [True] * len(sids)
+        assert broker_queue_length(app, runtime().celery.queue) - before == len(sids)
