@@ -126,6 +126,39 @@ def padding_widths(margin: float, coarse: int, grading: float) -> np.ndarray:
     return np.asarray(w)
 
 
+def _box_axes(grid: Grid, settings, margin_mm: float) -> tuple[list[np.ndarray], np.ndarray]:
+    """Node coordinates along each axis (index space) of the graded box, and the ROI's upper corner."""
+    c = int(settings.coarse_voxels)
+    grading = float(getattr(settings, "box_grading", 1.0) or 1.0)
+    axes, roi_hi = [], []
+    for n, s in zip(grid.size, grid.spacing):
+        ncell = int(np.ceil(n / c))
+        inner = -0.5 + c * np.arange(0, ncell + 1, dtype=np.float64)
+        pad = padding_widths(margin_mm / float(s), c, grading)
+        cum = np.cumsum(pad)
+        axes.append(np.concatenate([inner[0] - cum[::-1], inner, inner[-1] + cum]))
+        roi_hi.append(-0.5 + c * ncell)
+    return axes, np.asarray(roi_hi)
+
+
+def _distance_maps(labels: np.ndarray, grid: Grid, materials: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Voxel-unit distances to a material interface, to a bone interface and to the prostate."""
+    cls = material_classes(labels, materials)
+    rigid = np.isin(labels, [lid for lid, mat in materials.items() if mat.role == "rigid"])
+    soft = cls.copy()
+    soft[rigid] = cls[labels == L.SOFT_TISSUE][0] if (labels == L.SOFT_TISSUE).any() else -1
+    d_if = ndimage.distance_transform_edt(~interface_voxels(soft))
+    d_bone = ndimage.distance_transform_edt(~interface_voxels(rigid.astype(np.int8))) if rigid.any() \
+        else np.full(labels.shape, np.inf)
+    prost = labels == L.PROSTATE
+    sp = np.asarray(grid.spacing, float)
+    if prost.any():
+        d_pr = ndimage.distance_transform_edt(~prost, sampling=sp[::-1]) / sp.min()
+    else:
+        d_pr = np.full(labels.shape, np.inf)
+    return d_if, d_bone, d_pr
+
+
 def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
                box_margin_mm: float | None = None):
     """Graded Kuhn mesh of the mechanical box in index space: (p (N,3), t (M,4), rounds).
@@ -135,43 +168,21 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
     """
     from skfem import MeshTet
 
-    c = int(settings.coarse_voxels)
-    axes, roi_hi = [], []
-    margin_mm = box_margin(settings, box_margin_mm)
-    grading = float(getattr(settings, "box_grading", 1.0) or 1.0)
-    for n, s in zip(grid.size, grid.spacing):
-        ncell = int(np.ceil(n / c))
-        inner = -0.5 + c * np.arange(0, ncell + 1, dtype=np.float64)
-        pad = padding_widths(margin_mm / float(s), c, grading)
-        cum = np.cumsum(pad)
-        axes.append(np.concatenate([inner[0] - cum[::-1], inner, inner[-1] + cum]))
-        roi_hi.append(-0.5 + c * ncell)
-    roi_hi = np.asarray(roi_hi)
+    axes, roi_hi = _box_axes(grid, settings, box_margin(settings, box_margin_mm))
     m = MeshTet.init_tensor(*axes)
-    cls = material_classes(labels, materials)
-    rigid = np.isin(labels, [lid for lid, mat in materials.items() if mat.role == "rigid"])
-    soft = cls.copy()
-    soft[rigid] = cls[labels == L.SOFT_TISSUE][0] if (labels == L.SOFT_TISSUE).any() else -1
-    d_if = ndimage.distance_transform_edt(~interface_voxels(soft))  # voxel units
-    d_bone = ndimage.distance_transform_edt(~interface_voxels(rigid.astype(np.int8))) if rigid.any() \
-        else np.full(labels.shape, np.inf)
+    d_if, d_bone, d_pr = _distance_maps(labels, grid, materials)
     # bone interfaces get bone_factor x the level above one voxel, the level itself at or below it: the
     # levels at or below a voxel then share one geometry (organs and bones at the voxel labels), so their
     # differences converge (bones at 2 voxels there left d(1, 0.5) / d(2, 1) at 0.06 to 2.5 by region)
     bone_h = float(fine_voxels) * (settings.bone_factor if fine_voxels > 1.0 else 1.0)
     if settings.subvoxel_margin_mm is not None:
         bone_h = max(bone_h, 1.0)  # a local sub-voxel level leaves the bones at the one-voxel level's size
-    prost = labels == L.PROSTATE
-    sp = np.asarray(grid.spacing, float)
-    if prost.any():
-        d_pr = ndimage.distance_transform_edt(~prost, sampling=sp[::-1]) / sp.min()
-    else:
-        d_pr = np.full(labels.shape, np.inf)
-    margin = settings.prostate_margin_mm / sp.min()
+    sp_min = float(np.min(grid.spacing))
+    margin = settings.prostate_margin_mm / sp_min
     # sub-voxel sizes are spent only in and around the prostate; elsewhere the floor is one voxel
     local_sub = settings.subvoxel_margin_mm is not None
     floor_h = max(float(fine_voxels), 1.0) if local_sub else float(fine_voxels)
-    sub_margin = settings.subvoxel_margin_mm / sp.min() if local_sub else 0.0
+    sub_margin = settings.subvoxel_margin_mm / sp_min if local_sub else 0.0
     rounds = 0
     while True:
         p, t = m.p.T, m.t.T
@@ -179,12 +190,11 @@ def refine_box(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_v
         big = h > fine_voxels * 1.001
         if not big.any():
             break
-        above_floor = h > floor_h * 1.001
         cen = p[t].mean(axis=1)
         # the padding beyond the image ROI keeps its coarse cells (refined only to keep the mesh conforming)
         in_roi = np.all((cen > -0.5) & (cen < roi_hi), axis=1)
         big &= in_roi
-        above_floor &= in_roi
+        above_floor = (h > floor_h * 1.001) & in_roi
         reach = SQRT3_2 * h + 0.5 + settings.band * h
         d_pr_c = _sample_nearest(d_pr, cen)
         near_if = _sample_nearest(d_if, cen) <= reach
