@@ -1,6 +1,7 @@
 """Scale-out on the real Redis and PostgreSQL, loopback only (issue 12, "Benchmarks").
 
     python -m benchmarks.scale_out [--submissions 120] [--suite pelvis-quick] [--cases K] [--only scoring|build]
+                                   [--size XxYxZ] [--worker-threads 1]
 
 (a) exactly once: ``physreg serve`` (PostgreSQL, Redis) and 2 ``physreg worker`` processes score N
     submissions uploaded by 16 concurrent clients; per submission the DB holds one row per
@@ -13,6 +14,9 @@
 (c) ``build-suite --distributed`` of ``--suite`` (its first ``--cases`` cases) with 1 build worker,
     then 2 (``physreg build-worker``), the same hidden secret both times; wall time and ratio.
     ``--suite tiny`` is a 1-anatomy 4 mm suite for smoke runs; the build times are in the results file.
+
+Workers run with ``--worker-threads`` threads each (default 1): with N workers on an N-core host, each
+stands for one machine of a cluster; the compiled scoring kernels otherwise use every core in one worker.
 
 Each scoring phase uses a fresh PostgreSQL database (dropped afterwards) and its own queue and
 Redis key prefix (deleted afterwards). Every figure carries the load average (``os.getloadavg``)
@@ -102,6 +106,13 @@ def _celery_env(redis_url: str, tag: str) -> dict:
             "PHYSREG_BUILD_QUEUE": tag + "-build"}
 
 
+def _thread_env(n: int) -> dict:
+    """Thread caps of a worker process (numba kernels, BLAS, OpenMP); 0 leaves the libraries' defaults."""
+    if n <= 0:
+        return {}
+    return {k: str(n) for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+
+
 def exactly_once(db: PgDatabase, ids: list[int], worker_logs: list[str]) -> dict:
     """Score rows, attempts and worker-log lines per submission: each must show one scoring."""
     rows = db.rows("SELECT s.id, s.status, s.attempts, COUNT(sc.id) FROM submissions s "
@@ -138,7 +149,8 @@ def scoring_phase(n_workers: int, n_subs: int, size, args, tmp: Path, backlog: b
                "PHYSREG_REPUBLISH_AFTER_S": str(args.republish_after_s),
                **_celery_env(args.redis_url, tag)}
         token = cli(env, "admin", "create-team", "scaleout").splitlines()[-1]
-        workers = [Proc(["worker"], env, root / f"worker-{k}.log") for k in range(n_workers)]
+        workers = [Proc(["worker"], {**env, **_thread_env(args.worker_threads)}, root / f"worker-{k}.log")
+                   for k in range(n_workers)]
         server = Server(env, root / "server.log")
         try:
             if not backlog:
@@ -196,7 +208,8 @@ def build_phase(n_workers: int, args, tmp: Path, secret: str) -> dict:
              + suites.split_scenes(args.suite, "test", secret)][: args.cases]
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the coordinator (this process) publishes with the workers' settings
-    workers = [Proc(["build-worker"], env, root / f"build-worker-{k}.log") for k in range(n_workers)]
+    workers = [Proc(["build-worker"], {**env, **_thread_env(args.worker_threads)}, root / f"build-worker-{k}.log")
+               for k in range(n_workers)]
     root.mkdir(parents=True, exist_ok=True)
     load0 = _load()
     try:
@@ -240,9 +253,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--redis-url", default=os.environ.get("PHYSREG_BENCH_REDIS_URL", REDIS_URL))
     p.add_argument("--pg-admin-url", default=os.environ.get("PHYSREG_BENCH_PG_ADMIN_URL", PG_ADMIN))
     p.add_argument("--republish-after-s", type=float, default=600.0,
-                   help="workers' periodic sweep republishes rows queued longer than this (service default 10 s); "
-                        "a worker's start republishes every queued row whatever this is: the duplicate deliveries "
-                        "are counted in each phase's check")
+                   help="workers' periodic sweep republishes rows queued longer than this (service default 300 s); "
+                        "any duplicate delivery is counted in each phase's check")
+    p.add_argument("--worker-threads", type=int, default=1,
+                   help="threads of each worker process (numba, BLAS): 1 makes each worker one core, as one "
+                        "machine of N would be; on this 2-core host a worker left at the default already uses "
+                        "both cores, so 2 of them cannot be faster than 1 (0: the libraries' defaults)")
     p.add_argument("--timeout-s", type=float, default=1800.0, help="bound on each scoring phase's wait")
     p.add_argument("--out", default="results/scale_out.json")
     args = p.parse_args(argv)
