@@ -37,6 +37,10 @@ ABS_TOL_MM, REL_TOL = 0.02, 0.05
 IDENTITY_TOL = 0.01
 REGIONS = ("prostate", "domain")
 # The gate's methods and parameters (non-default settings are stated on the board with each method).
+# the pelvis-quick build (29 cases, each solved with the model it needs) took 1723 s on this 2-core host under
+# load; CI allows 90 min in all, tests included
+BUILD_TIMEOUT_S = 3000
+
 CI_METHODS: dict[str, dict] = {
     "identity": {},
     "demons": {"iterations": 60, "levels": 3, "sigma": 1.5, "image_sigma": 1.0},
@@ -59,7 +63,7 @@ def ensure_suite(cases_dir: Path, rebuild: bool) -> tuple[Path, str]:
     if fresh and not rebuild:
         return cases_dir, "reused"
     env = {**os.environ, "PHYSREG_DATA_DIR": str(cases_dir.parent)}
-    r = _physreg(env, "build-suite", SUITE, "--out", str(cases_dir), "--force", "--json", timeout=1800)
+    r = _physreg(env, "build-suite", SUITE, "--out", str(cases_dir), "--force", "--json", timeout=BUILD_TIMEOUT_S)
     if r.returncode != 0:
         raise SystemExit(f"build-suite {SUITE} failed:\n{r.stderr[-3000:]}")
     return cases_dir, "built"
