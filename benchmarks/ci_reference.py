@@ -36,11 +36,10 @@ BASELINE = Path(__file__).resolve().parent / "baselines" / f"{SUITE}.json"
 ABS_TOL_MM, REL_TOL = 0.02, 0.05
 IDENTITY_TOL = 0.01
 REGIONS = ("prostate", "domain")
-# The gate's methods and parameters (non-default settings are stated on the board with each method).
 # the pelvis-quick build (29 cases, each solved with the model it needs) took 1723 s on this 2-core host under
 # load; CI allows 90 min in all, tests included
 BUILD_TIMEOUT_S = 3000
-
+# The gate's methods and parameters (non-default settings are stated on the board with each method).
 CI_METHODS: dict[str, dict] = {
     "identity": {},
     "demons": {"iterations": 60, "levels": 3, "sigma": 1.5, "image_sigma": 1.0},
