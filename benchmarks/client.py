@@ -24,6 +24,7 @@ import httpx
 log = logging.getLogger(__name__)
 
 FINAL = ("scored", "failed", "superseded")
+SCORED = ("scored", "superseded")  # superseded: scored, and a newer scored upload of the method is on the board
 DEFAULT_URL = "http://127.0.0.1:8000"
 IMAGES = ("reference.nii.gz", "deformed.nii.gz")
 

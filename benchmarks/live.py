@@ -22,6 +22,8 @@ from typing import IO
 import httpx
 import numpy as np
 
+from benchmarks.client import FINAL
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -254,7 +256,7 @@ def wait_final(url: str, ids, timeout_s: float = 300.0, interval_s: float = 0.3)
                     last[sid] = status(c, url, sid)
                 except httpx.HTTPError:
                     continue
-                if last[sid].get("status") in ("scored", "failed"):
+                if last[sid].get("status") in FINAL:
                     pending.discard(sid)
             if pending:
                 time.sleep(interval_s)
@@ -273,7 +275,7 @@ def wait_scored(client: httpx.Client, url: str, ids: list[int], timeout_s: float
             if sid in done:
                 continue
             s = status(client, url, sid)
-            if s["status"] not in ("scored", "failed"):
+            if s["status"] not in FINAL:
                 break  # scored in id order: the rest are not done either
             done[sid] = s
         time.sleep(1.0)

@@ -19,6 +19,7 @@ import time
 
 import httpx
 
+from .client import SCORED
 from .live import children_matching, session_members, upload, wait_final
 from .reliability_broker import DOWN_BROKER, REDIS_URL, broker_down, redis_available, worker_kills
 from .reliability_lab import Lab, burst, healthy, result, until, wait_scoring
@@ -46,7 +47,7 @@ def scoring_child_kills(lab: Lab, rounds: int) -> dict:
                 reclaim.append(until(server.url, sid, lambda st: st["attempts"] >= 2 and st["status"] != "queued")
                                - t_kill)
                 final = wait_final(server.url, [sid], timeout_s=120, interval_s=0.05)
-                if final.get(sid, {}).get("status") == "scored":
+                if final.get(sid, {}).get("status") in SCORED:
                     retake.append(time.monotonic() - t_kill)
             survived += healthy(server.url)
         final = wait_final(server.url, accepted)

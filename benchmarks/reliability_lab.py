@@ -12,6 +12,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from .client import FINAL, SCORED
 from .live import Server, cli, npy_bytes, status, upload
 
 _field_lock = threading.Lock()
@@ -61,7 +62,7 @@ class Lab:
 
 def result(name: str, what: str, injected: int, survived: int, accepted: list[int], final: dict, **extra) -> dict:
     """A scenario's row: injected, survived, accepted, lost (accepted but never scored) and ``extra`` figures."""
-    lost = [i for i in accepted if final.get(i, {}).get("status") != "scored"]
+    lost = [i for i in accepted if final.get(i, {}).get("status") not in SCORED]
     attempts = [final[i].get("attempts", 0) for i in accepted if i in final]
     return {"name": name, "what": what, "injected": injected, "survived": survived, "accepted": len(accepted),
             "lost": len(lost), "lost_ids": lost[:20], "max_attempts_seen": max(attempts, default=0), **extra}
@@ -82,7 +83,7 @@ def wait_scoring(url: str, ids: list[int], timeout_s: float = 10.0) -> int | Non
                 st = status(c, url, sid)["status"]
                 if st == "scoring":
                     return sid
-            if all(status(c, url, sid)["status"] in ("scored", "failed") for sid in ids):
+            if all(status(c, url, sid)["status"] in FINAL for sid in ids):
                 return None
             time.sleep(0.01)
     return None

@@ -11,6 +11,7 @@ from collections import defaultdict
 import httpx
 import numpy as np
 
+from .client import SCORED
 from .faultkit import RssOverTime, upload, wait_final
 
 MIX = (("leaderboard", 0.6), ("status", 0.3), ("upload", 0.1))
@@ -73,7 +74,7 @@ def mixed_load(server, lab, suite: str, duration_s: float, clients: int, seed: i
                        "p99_ms": round(1e3 * _pct(xs, 99), 1), "errors": errors,
                        "codes": dict(sorted(codes[kind].items()))}
     total = sum(len(xs) for xs in lat.values())
-    lost = [i for i in accepted if final.get(i, {}).get("status") != "scored"]
+    lost = [i for i in accepted if final.get(i, {}).get("status") not in SCORED]
     return {"clients": clients, "duration_s": round(wall, 1), "requests": total, "per_s": round(total / wall, 1),
             "errors": sum(k["errors"] for k in kinds.values()), "kinds": kinds, "uploads_accepted": len(accepted),
             "lost": len(lost), "drain_s": round(drain, 1), "rss_mb": rss.samples}
