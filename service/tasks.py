@@ -124,6 +124,15 @@ _broker_conf: tuple | None = None  # the broker configuration the app's connecti
 _RUNTIME_LOCK = threading.Lock()
 
 
+def _new_runtime_lock() -> None:
+    """A forked child (a Celery prefork child) gets a fresh lock: its parent may have held it at the fork."""
+    global _RUNTIME_LOCK
+    _RUNTIME_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_new_runtime_lock)
+
+
 def runtime() -> Runtime:
     """Settings, Celery settings and a DB session factory of this process, built once from the environment.
 
