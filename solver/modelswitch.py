@@ -1,6 +1,7 @@
 """Which mechanical model a case needs: P1 linear elasticity where strain is small, else neo-Hookean.
 
-The linear solution decides. When its volume p99 principal strain exceeds STRAIN_THRESHOLD or
+The linear solution decides. When its p99 principal strain over the image ROI's volume (the box
+padding excluded: it would dilute the figure) exceeds STRAIN_THRESHOLD or
 any element has det F <= DETF_THRESHOLD, the case is re-solved on the same mesh with the same
 boundary data by the compressible neo-Hookean model (solver.hyperelastic, solver.newton), with
 the same E and nu per element (so the two agree at small strain). A pressure load is then a
@@ -63,13 +64,15 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     from .casestats import element_strain, volume_percentile
 
     m = sol.mesh
-    p99 = volume_percentile(element_strain(m.nodes, m.tets, sol.u), m.nodes, m.tets, 0.99)
+    roi = m.tets if m.in_roi is None else m.tets[m.in_roi]  # the image ROI: the box padding would dilute it
+    p99 = volume_percentile(element_strain(m.nodes, roi, sol.u), m.nodes, roi, 0.99)
     jmin = float(min_jacobian(m.nodes, m.tets, sol.u).min())
     model, reason = model_decision(p99, jmin)
     prost = m.sets.get("prostate", np.zeros(0, int))
     stats = {"model": model, "model_reason": reason,
              "model_criteria": {"strain_threshold": STRAIN_THRESHOLD, "det_f_threshold": DETF_THRESHOLD,
-                                "linear_p99_principal_strain": p99, "linear_min_det_F": jmin}}
+                                "linear_p99_principal_strain": p99, "linear_min_det_F": jmin,
+                                "strain_volume": "image ROI" if m.in_roi is not None else "whole mesh"}}
     t0 = time.perf_counter()
     nh = NeoHookean(m.nodes, m.tets, lam, mu)
     dofs, vals = sol.bc.fixed_dofs()

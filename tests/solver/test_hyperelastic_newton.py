@@ -96,11 +96,9 @@ def test_pipeline_switches_model_by_strain_and_ships_no_fold(tmp_path):
     from solver.pipeline import build_case
     from solver.scene import GridSpec, MeshSettings, Scene
 
-    # The former 64 mm box of uniform cells: the switch's strain figure is taken over the whole mechanical
-    # box, which the 320 mm graded padding dilutes (issue 6 note: open); this test is about the switch.
+    # the production box (320 mm graded padding): the switch's strain figure is over the image ROI only
     sc = Scene(case_id="nh-x4", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
-               mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False, box_margin_mm=64.0,
-                                 box_grading=1.0),
+               mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
                load={"kind": "surface", "scale": 2.0})
     anat = build_anatomy(sc)
     sol1 = solve_level(sc, anat, 1.0, load=sc.load.model_copy(update={"scale": 1.0}))
