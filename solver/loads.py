@@ -22,6 +22,9 @@
   the driven organs, so this rarely happens).
 - The prostate never gets a boundary condition: organ-surface nodes that belong to a
   prostate tet are left free (it moves only through the tissue).
+- An organ-surface node whose prescribed motion alone folds an element of prescribed nodes only
+  (a wall pressed onto a bone) is released (``release_prescribed_folds``; counted in
+  ``info["released_nodes"]``): no model could unfold that element.
 
 The module runs past ~300 lines on purpose: the load kinds share the organ node sets and the
 surface sampling, and the parametric field's docstring is its specification.
@@ -325,6 +328,36 @@ def _match_target_labels(mesh: PelvisMesh, organ: str, organ_labels, outer, inne
     return matched, offsets
 
 
+def release_prescribed_folds(nodes: np.ndarray, tets: np.ndarray, zero_nodes: np.ndarray, sn: np.ndarray,
+                             sv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Organ-surface nodes ``sn`` (values ``sv``, mm) without those whose prescribed motion alone folds an
+    element whose four nodes are all prescribed (with the fixed ``zero_nodes``): (sn, sv, released nodes).
+
+    Such an element (a wall one element thick pressed onto a bone, or two walls pressed together) is
+    decided by the data alone, and no model unfolds it. Its organ-surface nodes are released and move
+    with the tissue: the fixed neighbour wins, as a node on both a bone and an organ keeps u = 0. Each
+    round releases at least one node (an element of fixed nodes only does not move), so it ends; on data
+    that fold nothing it releases nothing and changes nothing.
+    """
+    from .hyperelastic import prescribed_folds
+
+    released = []
+    zero_nodes = np.asarray(zero_nodes, np.int64)
+    while sn.size:
+        fixed = np.concatenate([zero_nodes, sn])
+        vals = np.concatenate([np.zeros((zero_nodes.size, 3)), sv])
+        bad = prescribed_folds(nodes, tets, (3 * fixed[:, None] + np.arange(3)).ravel(), vals.ravel())
+        if bad.size == 0:
+            break
+        drop = np.isin(sn, tets[bad].ravel())
+        released.append(sn[drop])
+        sn, sv = sn[~drop], sv[~drop]
+    out = np.concatenate(released) if released else np.zeros(0, np.int64)
+    if out.size:
+        log.info("released %d organ-surface node(s) whose prescribed motion alone folds an element", out.size)
+    return sn, sv, np.sort(out)
+
+
 def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
                         target_labels: np.ndarray | None = None,
                         target_surfaces: dict[str, np.ndarray] | None = None) -> BoundaryConditions:
@@ -348,6 +381,8 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
         info.update(sinfo)
         keep = ~np.isin(sn, zero_nodes)          # bone / ROI boundary win
         sn, sv = sn[keep], sv[keep] * load.scale
+        sn, sv, released = release_prescribed_folds(mesh.nodes, mesh.tets, zero_nodes, sn, sv)
+        info["released_nodes"] = int(released.size)
         nodes = np.concatenate([zero_nodes, sn])
         vals = np.concatenate([np.zeros((zero_nodes.size, 3)), sv])
         info["max_prescribed_mm"] = float(np.linalg.norm(sv, axis=1).max()) if sv.size else 0.0

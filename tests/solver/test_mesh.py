@@ -140,6 +140,49 @@ def test_surface_loads_never_constrain_the_prostate(case):
     _assert_prostate_free(m, bcs)
 
 
+def test_prescribed_folds_release_exactly_the_wall_nodes_that_cause_them():
+    """Two stacked unit cubes, the bottom plane fixed: the middle plane pushed 1.5 below the bottom folds the
+    lower layer by the data alone, so its nodes are released; the top plane, moved rigidly with it, is kept."""
+    from skfem import MeshTet
+
+    from solver.hyperelastic import prescribed_folds
+    from solver.loads import release_prescribed_folds
+
+    m = MeshTet.init_tensor(np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.array([0.0, 1.0, 2.0]))
+    nodes, tets = m.p.T, m.t.T
+    z = nodes[:, 2]
+    zero, mid, top = np.flatnonzero(z == 0), np.flatnonzero(z == 1), np.flatnonzero(z == 2)
+    sn = np.concatenate([mid, top])
+    sv = np.tile([0.0, 0.0, -1.5], (sn.size, 1))
+    kept, vals, released = release_prescribed_folds(nodes, tets, zero, sn, sv)
+    assert released.tolist() == sorted(mid.tolist()) and kept.tolist() == top.tolist()
+    assert np.array_equal(vals, sv[np.isin(sn, top)])
+    fixed = np.concatenate([zero, kept])
+    u = np.concatenate([np.zeros((zero.size, 3)), vals])
+    assert prescribed_folds(nodes, tets, (3 * fixed[:, None] + np.arange(3)).ravel(), u.ravel()).size == 0
+    same = release_prescribed_folds(nodes, tets, zero, sn, -0.1 * sv)  # data that fold nothing: unchanged
+    assert np.array_equal(same[0], sn) and np.array_equal(same[1], -0.1 * sv) and same[2].size == 0
+
+
+def test_surface_data_that_fold_walls_release_only_those_nodes(case):
+    """x8 of the parametric load presses walls onto fixed neighbours: the data alone would fold elements of
+    prescribed nodes only. Those organ nodes are released; every other node keeps 8 x its x1 value."""
+    from solver.hyperelastic import prescribed_folds
+
+    sc, anat, m = case
+    bc1 = boundary_conditions(m, anat.labels, anat.grid, SurfaceLoad())
+    bc8 = boundary_conditions(m, anat.labels, anat.grid, SurfaceLoad(scale=8.0))
+    assert bc1.info["released_nodes"] == 0 and bc8.info["released_nodes"] > 0
+    d1, v1 = bc1.fixed_dofs()
+    assert prescribed_folds(m.nodes, m.tets, d1, 8.0 * v1).size > 0  # unreleased, x8 folds by the data alone
+    assert prescribed_folds(m.nodes, m.tets, *bc8.fixed_dofs()).size == 0
+    assert np.isin(bc8.fixed_nodes, bc1.fixed_nodes).all()
+    assert bc1.fixed_nodes.size - bc8.fixed_nodes.size == bc8.info["released_nodes"]
+    zero = np.union1d(m.sets["bone"], m.sets["roi_boundary"])
+    assert np.isin(zero, bc8.fixed_nodes).all()  # only organ-surface nodes are released
+    assert np.array_equal(bc8.fixed_values, 8.0 * bc1.fixed_values[np.isin(bc1.fixed_nodes, bc8.fixed_nodes)])
+
+
 def test_parametric_surface_data_is_smooth(case):
     """The prescribed organ motion has a small gradient along every prescribed mesh edge.
 

@@ -19,9 +19,9 @@ TINY = suites.SuiteSpec(grid=GridSpec(size=(40, 30, 36), spacing=(4.0, 4.0, 4.0)
                         n_train=1, n_test=1, ladder=())
 
 
-# exp1 as the parametric surface load, not the day-2 match: on this small ROI a drawn hidden anatomy can hold
-# a tet whose four nodes all lie on matched surfaces, which every match draw folds, and the build of that case
-# then fails (seen once in a full run; issue 6 note). These tests are about the secret, not the load kind.
+# exp1 as the parametric surface load, not the day-2 match: these tests are about the secret, not the load kind.
+# (A drawn hidden anatomy on this small ROI once held a tet of matched surface nodes only, which every match draw
+# folded, and its build failed; such nodes are now released, tests/solver/test_mesh.py::*release*.)
 NO_MATCH = ("solver.load_draws.match_available", lambda: False)
 
 
