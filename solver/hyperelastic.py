@@ -135,15 +135,22 @@ class NeoHookean:
 def follower_pressure(nodes, u, faces, pressure_kPa) -> tuple[np.ndarray, sp.csr_matrix]:
     """Pressure on the deformed triangles x = X + u: nodal force (3N,) mN and its symmetrized stiffness.
 
-    Each vertex of a face takes -p a / 3 with a = 0.5 (x1 - x0) x (x2 - x0) the deformed area
-    normal (orientation as solver.fem.pressure_load). The returned matrix is the symmetric part of
-    -d f / d u, the load stiffness to add to the tangent; over a closed cavity (or one closed by
-    symmetry planes) the antisymmetric parts cancel, so Newton stays quadratic.
+    ``pressure_kPa`` is a scalar or one value per face (a non-uniform pressure is attached to the
+    wall: each face keeps the value set at its reference position). Each vertex of a face takes
+    -p a / 3 with a = 0.5 (x1 - x0) x (x2 - x0) the deformed area normal (orientation as
+    solver.fem.pressure_load). The returned matrix is the symmetric part of -d f / d u, the load
+    stiffness to add to the tangent; over a closed cavity (or one closed by symmetry planes) under
+    a uniform pressure the antisymmetric parts cancel, so Newton stays quadratic (a smoothly varying
+    pressure leaves an antisymmetric part of the order of its change across one face).
     """
     x = np.asarray(nodes, dtype=np.float64) + np.asarray(u, dtype=np.float64).reshape(-1, 3)
     faces = np.asarray(faces, dtype=np.int64)
     N = len(x)
-    p = float(pressure_kPa)
+    p = np.asarray(pressure_kPa, dtype=np.float64)
+    if p.ndim:
+        if p.shape != (len(faces),):
+            raise ValueError(f"pressure per face has shape {p.shape}, expected ({len(faces)},)")
+        p = p[:, None]
     an = face_area_normals(x, faces)
     f = np.zeros((N, 3))
     for k in range(3):
@@ -155,7 +162,7 @@ def follower_pressure(nodes, u, faces, pressure_kPa) -> tuple[np.ndarray, sp.csr
         S = np.zeros((len(faces), 3, 3))
         S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = -e[:, 2], e[:, 1], -e[:, 0]
         S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = e[:, 2], -e[:, 1], e[:, 0]
-        blk = (p / 3.0) * S                    # -d f_vertex / d x_k, the same for every vertex
+        blk = (p[..., None] / 3.0) * S if p.ndim else (p / 3.0) * S  # -d f_vertex / d x_k, the same for every vertex
         for v in range(3):
             r = 3 * faces[:, v, None, None] + np.arange(3)[None, :, None]
             c = 3 * faces[:, k, None, None] + np.arange(3)[None, None, :]

@@ -56,6 +56,7 @@ class BoundaryConditions:
     force: np.ndarray              # (3N,) mN
     loaded_nodes: np.ndarray       # (L,) int
     info: dict = field(default_factory=dict)
+    face_pressure: np.ndarray | None = None  # (F,) kPa on mesh.faces["bladder_lumen"] (a pressure load)
 
     def fixed_dofs(self) -> tuple[np.ndarray, np.ndarray]:
         """Node-interleaved dofs 3*node+comp and their values."""
@@ -366,6 +367,7 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
     zero_nodes = np.union1d(mesh.sets["bone"], mesh.sets["roi_boundary"])
     force = np.zeros(3 * n)
     loaded = np.zeros(0, np.int32)
+    face_p = None
     info: dict = {"kind": load.kind, "scale": float(load.scale)}
     if load.kind == "match" and target_labels is None and target_surfaces is None:
         raise ValueError("a match load needs the day-2 target label map (solver.loads.day2_targets)")
@@ -395,12 +397,14 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
         g = np.asarray(getattr(load, "gradient_per_mm", (0.0, 0.0, 0.0)), float)
         if g.any():  # non-uniform: p (1 + g . (c - c_lumen)) per face
             c = mesh.nodes[faces].mean(axis=1)
-            force = pressure_load(mesh.nodes, faces, p * (1.0 + (c - c.mean(axis=0)) @ g))
+            face_p = p * (1.0 + (c - c.mean(axis=0)) @ g)
         else:
-            force = pressure_load(mesh.nodes, faces, p)
+            face_p = np.full(faces.shape[0], float(p))
+        force = pressure_load(mesh.nodes, faces, face_p)
         loaded = np.unique(faces).astype(np.int32)
         nodes, vals = zero_nodes, np.zeros((zero_nodes.size, 3))
-        info.update(pressure_kPa=float(p), n_faces=int(faces.shape[0]),
+        info.update(pressure_kPa=float(p), face_pressure_kPa=[float(face_p.min()), float(face_p.max())],
+                    n_faces=int(faces.shape[0]),
                     total_force_mN=float(np.linalg.norm(force.reshape(-1, 3).sum(axis=0))))
     else:
         raise ValueError(f"unknown load kind {load.kind!r}")
@@ -409,4 +413,4 @@ def boundary_conditions(mesh: PelvisMesh, labels: np.ndarray, grid: Grid, load,
     info["n_fixed_nodes"] = int(nodes.size)
     info["n_loaded_nodes"] = int(loaded.size)
     return BoundaryConditions(fixed_nodes=nodes.astype(np.int32), fixed_values=vals, force=force,
-                              loaded_nodes=loaded, info=info)
+                              loaded_nodes=loaded, info=info, face_pressure=face_p)

@@ -63,7 +63,8 @@ class _Problem:
         mask[(3 * np.unique(model.tets)[:, None] + np.arange(3)).ravel()] = True
         mask[self.fixed] = False
         self.free = np.flatnonzero(mask)
-        self.faces, self.pressure = faces, float(pressure)
+        p = np.asarray(pressure, dtype=np.float64)  # scalar, or one value per face
+        self.faces, self.pressure = faces, (p if p.ndim else float(p))
         self._gather, self._nnz = None, -1
 
     def residual(self, u, t, st):
@@ -132,13 +133,13 @@ class _Amg:
         return x, it
 
 
-def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces=None, pressure: float = 0.0,
+def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces=None, pressure=0.0,
                       settings: NewtonSettings | None = None) -> tuple[np.ndarray, dict]:
     """Equilibrium displacement u (N, 3) mm of the neo-Hookean problem at full load, and a report.
 
     ``fixed_dofs``/``fixed_vals``: Dirichlet dofs (3 node + comp) and their full-load values (mm);
     ``u_linear`` (N, 3): the linear solution at full load (the first predictor); ``faces`` (F, 3)
-    with ``pressure`` (kPa): a follower pressure (orientation as solver.fem.pressure_load).
+    with ``pressure`` (kPa, scalar or one value per face): a follower pressure (orientation as solver.fem.pressure_load).
     Raises NewtonError when a load step below ``settings.min_dt`` still fails, and
     FoldedFieldError at once when the prescribed data alone fold elements whose nodes are all
     prescribed (measured on pelvis-v1 ladder x4, 2 mm mesh: 33k fully prescribed wall elements,
@@ -266,7 +267,7 @@ def _timed(times, key, fn, *args):
     return out
 
 
-def first_correction(model: NeoHookean, fixed_dofs, fixed_vals, u, faces=None, pressure: float = 0.0,
+def first_correction(model: NeoHookean, fixed_dofs, fixed_vals, u, faces=None, pressure=0.0,
                      settings: NewtonSettings | None = None) -> np.ndarray:
     """One Newton correction du (N, 3) mm of the full-load neo-Hookean problem from u (N, 3).
 

@@ -128,6 +128,34 @@ def test_follower_pressure_force_and_stiffness():
     assert np.linalg.norm(-fd - Kp @ d) <= 1e-7 * np.linalg.norm(fd)
 
 
+def test_follower_pressure_per_face():
+    """A pressure that varies over the wall: the force is the per-face load on the deformed surface,
+    linear in the pressure, and the returned matrix is the symmetric part of -df/du (checked by
+    central differences in two random directions)."""
+    p, t = jittered_box(n=4)
+    faces = _closed_surface(p, t)
+    u = _field(p, amp=0.1)
+    c = p[faces].mean(axis=1)
+    pf = 2.0 * (1.0 + 0.05 * (c[:, 0] - 5.0))
+    f, Kp = follower_pressure(p, u, faces, pf)
+    assert np.allclose(f, fem.pressure_load(p + u, faces, pf))
+    f1, _ = follower_pressure(p, u, faces, 2.0)
+    f2, _ = follower_pressure(p, u, faces, pf - 2.0)
+    assert np.allclose(f, f1 + f2, rtol=0, atol=1e-12 * np.abs(f).max())
+    assert not np.allclose(f, follower_pressure(p, u, faces, float(pf.mean()))[0])  # the variation counts
+    rng = np.random.default_rng(1)
+    d1, d2 = rng.normal(size=u.size), rng.normal(size=u.size)
+    h = 1e-6
+
+    def jac(d):  # -df/du d by central differences
+        return -(follower_pressure(p, u.ravel() + h * d, faces, pf)[0]
+                 - follower_pressure(p, u.ravel() - h * d, faces, pf)[0]) / (2 * h)
+    sym = 0.5 * (d1 @ jac(d2) + d2 @ jac(d1))
+    assert abs(d1 @ (Kp @ d2) - sym) <= 1e-7 * abs(sym)
+    with pytest.raises(ValueError, match="pressure per face"):
+        follower_pressure(p, u, faces, pf[:-1])
+
+
 def test_folded_field_is_refused():
     p, t = jittered_box(n=4)
     fold = np.zeros_like(p)

@@ -154,9 +154,10 @@ def test_folded_field_is_never_written(tmp_path):
 
 
 def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch):
-    """exp2's bladder pressure forced through the neo-Hookean path (threshold lowered): the load
-    follows the deformed lumen surface, equilibrium holds with that load, and
-    the two models' relative difference shrinks in proportion to the load."""
+    """exp2's bladder pressure, with a gradient over the wall, forced through the neo-Hookean path
+    (threshold lowered): the load follows the deformed lumen surface, equilibrium holds with the
+    drawn per-face pressure (not with its uniform mean: the gradient is kept), and the two models'
+    relative difference shrinks in proportion to the load."""
     from solver import modelswitch
     from solver.anatomy import build_anatomy
     from solver.levels import lame_per_element, solve_level
@@ -164,7 +165,7 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
 
     sc = Scene(case_id="nh-exp2", suite="tiny", grid=GridSpec(size=(48, 36, 44), spacing=(4.0, 4.0, 4.0)),
                mesh=MeshSettings(coarse_voxels=4, levels=[2.0], select_level=False),
-               load={"kind": "pressure", "bladder_pressure_kPa": -0.45})
+               load={"kind": "pressure", "bladder_pressure_kPa": -0.45, "gradient_per_mm": (0.0, 0.015, -0.015)})
     sol = solve_level(sc, build_anatomy(sc), 2.0)
     monkeypatch.setattr(modelswitch, "STRAIN_THRESHOLD", -1.0)
     lam, mu = lame_per_element(sol.mesh, sc.materials)
@@ -173,10 +174,15 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
     m = sol.mesh
     nh = NeoHookean(m.nodes, m.tets, lam, mu)
     from solver.hyperelastic import follower_pressure
-    fe, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], -0.45)
-    R = (nh.internal_force(nh.state(out.u)) - fe).reshape(-1, 3)
+    pf = sol.bc.face_pressure
+    assert pf.shape == (len(m.faces["bladder_lumen"]),) and pf.min() < -0.45 * 1.2 and pf.max() > -0.45 * 0.8
+    fi = nh.internal_force(nh.state(out.u))
     free = np.setdiff1d(np.arange(len(m.nodes)), sol.bc.fixed_nodes)
+    fe, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], pf)
+    R = (fi - fe).reshape(-1, 3)
     assert np.linalg.norm(R[free]) <= 1e-8 * np.linalg.norm(fe)
+    fe_mean, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], float(pf.mean()))
+    assert np.linalg.norm((fi - fe_mean).reshape(-1, 3)[free]) > 1e-2 * np.linalg.norm(fe)
     rel = np.linalg.norm(out.u - sol.u) / np.linalg.norm(sol.u)
     # a tenth of the pressure: the models' relative difference is first order in the load
     anat = build_anatomy(sc)
