@@ -301,6 +301,11 @@ def _finite(v):
     return v if np.isfinite(v) else None
 
 
+def scores_metric_version(session: Session, submission_id: int) -> int | None:
+    """The oldest ``metric_version`` among a submission's score rows (None when it has none)."""
+    return session.scalar(select(func.min(Score.metric_version)).where(Score.submission_id == submission_id))
+
+
 def scores_of(session: Session, submission_id: int) -> dict:
     """Scores of a submission as ``{region: {metric: {stat: value}}}``."""
     out: dict = {}

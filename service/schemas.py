@@ -130,7 +130,8 @@ class SubmissionPublic(BaseModel):
         "status": "scored", "error": None, "warnings": [], "format": "nifti", "convention": "inverse",
         "frame": "lps", "units": "mm", "runtime_s": 12.5, "sha256": "9f86d081884c7d65...", "size_bytes": 29491200,
         "attempts": 1, "created_at": "2026-12-12T06:00:00", "started_at": "2026-12-12T06:00:01",
-        "finished_at": "2026-12-12T06:00:03", "scores_hidden": False,
+        "finished_at": "2026-12-12T06:00:03", "scores_hidden": False, "metric_version": 1,
+        "current_metric_version": 1,
         "scores": {"prostate": {"eps_abs": {"mean": 0.41, "std": 0.2, "median": 0.38, "p95": 0.8, "max": 1.3},
                                 "dice": {"mean": 0.93}}}})
     id: int
@@ -157,6 +158,11 @@ class SubmissionPublic(BaseModel):
     finished_at: datetime | None
     scores_hidden: bool = Field(description="true for a hidden suite whose per-case scores are not released")
     scores: dict[str, dict[str, dict[str, float]]] | None
+    metric_version: int | None = Field(
+        None, description="the metric definition these scores were computed with (solver.scoring.METRIC_VERSION; "
+                          "0: before versions were recorded); null while unscored or hidden. An operator's "
+                          "`physreg admin rescore` brings older rows to current_metric_version")
+    current_metric_version: int = Field(description="this server's metric definition")
 
 
 class LeaderboardRow(BaseModel):

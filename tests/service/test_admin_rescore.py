@@ -107,6 +107,28 @@ def test_rescore_queues_older_rows_keeps_them_until_replaced_and_is_idempotent(s
     assert capsys.readouterr().out.split() == [str(other_suite)]
 
 
+def test_submission_api_reports_the_metric_version_of_its_scores(scored):
+    """GET /submissions/{id} says which metric definition its scores come from: the current one after
+    scoring, 0 for rows aged as before migration 0004, and the current one again after a rescore."""
+    from service.app import create_app
+    from solver.scoring import METRIC_VERSION
+
+    settings, factory, ids = scored
+    sid = ids["m", "affine-2"]
+    with TestClient(create_app(settings)) as client:
+        def version():
+            body = client.get(f"/api/v1/submissions/{sid}").json()
+            assert body["current_metric_version"] == METRIC_VERSION
+            return body["status"], body["metric_version"]
+        assert version() == ("scored", METRIC_VERSION)
+        _age(factory, sid)
+        assert version() == ("scored", 0)
+        assert _rescore(settings, "m", suite="test") == 0
+        assert version() == ("queued", None)  # no scores shown while it is rescored
+        process_submission(sid, factory, settings)
+        assert version() == ("scored", METRIC_VERSION)
+
+
 def test_rescore_finds_methods_by_id_team_and_name_and_refuses_ambiguity(scored, capsys):
     settings, factory, ids = scored
     add_submission(factory, settings, "affine-1", np.zeros((16, 20, 24, 3)), team="lab2", method="m")

@@ -185,6 +185,7 @@ def _status(factory, sid: int) -> str:
             summary="Status, error, warnings and per-region scores of a submission")
 def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
     """One submission with its status and scores; 404 if unknown."""
+    from solver.scoring import METRIC_VERSION
     with factory() as s:
         sub = s.get(Submission, submission_id)
         if sub is None:
@@ -192,6 +193,7 @@ def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
         suite = sub.case.suite
         hidden = not suite.per_case_scores_visible
         scores = None if hidden or sub.status != "scored" else crud.scores_of(s, sub.id)
+        version = None if scores is None else crud.scores_metric_version(s, sub.id)
         newer = dedupe.superseded_by(s, sub)  # a newer scored submission of its method is on the board
         status = "superseded" if newer is not None and sub.status == "scored" else sub.status
         return SubmissionPublic(
@@ -200,7 +202,8 @@ def get_submission(submission_id: SubmissionIdPath, factory: SessionFactoryDep):
             convention=sub.convention, frame=sub.frame, units=sub.units, runtime_s=sub.runtime_s,
             sha256=dedupe.file_sha256(s, sub),
             size_bytes=sub.size_bytes, attempts=sub.attempts, created_at=sub.created_at, started_at=sub.started_at,
-            finished_at=sub.finished_at, scores_hidden=hidden, scores=scores)
+            finished_at=sub.finished_at, scores_hidden=hidden, scores=scores, metric_version=version,
+            current_metric_version=METRIC_VERSION)
 
 
 # -- dry run (POST /validate): same form, reader and limits, nothing stored, no quota ----------------
