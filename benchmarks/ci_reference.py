@@ -4,7 +4,7 @@
     python -m benchmarks.ci_reference --update-baseline   # rewrite benchmarks/baselines/pelvis-quick.json
 
 Starts ``physreg serve`` (embedded default: SQLite + in-process worker) on a free loopback
-port with a temporary data dir, builds ``pelvis-quick`` (or reuses bundles in ``--cases-dir``
+port with a temporary data dir, builds ``pelvis-quick``'s public split (or reuses bundles in ``--cases-dir``
 that are newer than every solver/ source file), creates a team with ``physreg admin``,
 submits identity, demons, level-set, viscous fluid and fluid-like demons on every public case
 over HTTP, waits for every score and prints the leaderboard. It fails when
@@ -36,8 +36,8 @@ BASELINE = Path(__file__).resolve().parent / "baselines" / f"{SUITE}.json"
 ABS_TOL_MM, REL_TOL = 0.02, 0.05
 IDENTITY_TOL = 0.01
 REGIONS = ("prostate", "domain")
-# the pelvis-quick build (29 cases, each solved with the model it needs) took 1723 s on this 2-core host under
-# load; CI allows 90 min in all, tests included
+# pelvis-quick's public split (15 cases, each solved with the model it needs) took about 10 min on this 2-core host
+# beside another job; CI allows 90 min in all, tests included
 BUILD_TIMEOUT_S = 3000
 # The gate's methods and parameters (non-default settings are stated on the board with each method).
 CI_METHODS: dict[str, dict] = {
@@ -54,15 +54,17 @@ def _physreg(env: dict, *args: str, **kw) -> subprocess.CompletedProcess:
 
 
 def ensure_suite(cases_dir: Path, rebuild: bool) -> tuple[Path, str]:
-    """Bundles of the suite (public and hidden split) in ``cases_dir``; built when absent or older
-    than any solver/ source. Returns (cases_dir, "reused" | "built")."""
+    """Bundles of the suite's public split in ``cases_dir`` (the gate scores public cases only; a hidden
+    split found there is served too); built when absent or older than any solver/ source.
+    Returns (cases_dir, "reused" | "built")."""
     public = sorted((cases_dir / SUITE).glob("*.h5"))
     newest_src = max(p.stat().st_mtime for p in (REPO / "solver").rglob("*.py"))
     fresh = public and min(p.stat().st_mtime for p in public) > newest_src
     if fresh and not rebuild:
         return cases_dir, "reused"
     env = {**os.environ, "PHYSREG_DATA_DIR": str(cases_dir.parent)}
-    r = _physreg(env, "build-suite", SUITE, "--out", str(cases_dir), "--force", "--json", timeout=BUILD_TIMEOUT_S)
+    r = _physreg(env, "build-suite", SUITE, "--public-only", "--out", str(cases_dir), "--force", "--json",
+                 timeout=BUILD_TIMEOUT_S)
     if r.returncode != 0:
         raise SystemExit(f"build-suite {SUITE} failed:\n{r.stderr[-3000:]}")
     return cases_dir, "built"

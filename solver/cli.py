@@ -10,6 +10,9 @@ def _build_suite(args) -> int:
 
     if not args.distributed:
         return build_suite_command(args)
+    if args.public_only:
+        sys.stderr.write("error: --public-only builds in this process; drop --distributed, or build both splits\n")
+        return 2
     from .build_coordinator import build_suite_distributed
     from .distributed import BrokerMissingError, settings
 
@@ -50,6 +53,8 @@ def register(sub) -> None:
     s.add_argument("--out", default=None, help="output folder (default <DATA_DIR>/cases)")
     s.add_argument("--force", action="store_true", help="rebuild cases that already exist")
     s.add_argument("--json", action="store_true", help="print one JSON summary object")
+    s.add_argument("--public-only", action="store_true",
+                   help="build the public split only (the same bundles as a full build; no hidden split, no secret)")
     s.add_argument("--distributed", action="store_true",
                    help="one Celery task per case on PHYSREG_BROKER_URL, built by `physreg build-worker` processes")
     s.set_defaults(func=_build_suite)

@@ -264,11 +264,14 @@ def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path
     return path
 
 
-def build_suite(name: str, out_dir: str | Path | None = None, force: bool = False, progress: bool = True) -> dict:
+def build_suite(name: str, out_dir: str | Path | None = None, force: bool = False, progress: bool = True,
+                public_only: bool = False) -> dict:
     """Build suite ``name`` and its hidden ``-test`` split into ``out_dir/<suite>/<case_id>.h5``.
 
     Existing bundles are skipped unless ``force``. The returned summary names where the hidden
-    split's secret came from (``secret_source``), never the secret.
+    split's secret came from (``secret_source``), never the secret. ``public_only`` builds the public
+    split alone: the same bundles as a full build, since the public cases are built first and their
+    independence redraws compare them with each other only.
     """
     from tqdm import tqdm
 
@@ -276,9 +279,12 @@ def build_suite(name: str, out_dir: str | Path | None = None, force: bool = Fals
     if name not in SUITES:
         raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(SUITES))}")
     out_dir = Path(out_dir) if out_dir else default_out_dir()
-    secret, source = resolve_secret(out_dir / f"{name}-test", force)
+    if public_only:
+        secret, source = None, "not built (public split only)"
+    else:
+        secret, source = resolve_secret(out_dir / f"{name}-test", force)
     log.info("hidden split %s-test: secret %s", name, source)
-    scenes = split_scenes(name, "train") + split_scenes(name, "test", secret)
+    scenes = split_scenes(name, "train") + ([] if public_only else split_scenes(name, "test", secret))
     from .hyperelastic import FoldedFieldError
     from .newton import NewtonError
 
@@ -321,10 +327,11 @@ def is_upper_ladder_rung(sc: Scene) -> bool:
 
 
 def build_suite_command(args, builder=None) -> int:
-    """``physreg build-suite NAME [--out DIR] [--force] [--json]``; ``builder`` (default :func:`build_suite`)
+    """``physreg build-suite NAME [--out DIR] [--force] [--public-only] [--json]``; ``builder`` (default :func:`build_suite`)
     has its signature, e.g. ``build_coordinator.build_suite_distributed`` for ``--distributed``."""
+    extra = {"public_only": True} if getattr(args, "public_only", False) else {}
     try:
-        res = (builder or build_suite)(args.name, args.out, force=args.force, progress=True)
+        res = (builder or build_suite)(args.name, args.out, force=args.force, progress=True, **extra)
     except (KeyError, SuiteSecretError) as exc:
         sys.stderr.write(f"error: {exc.args[0]}\n")
         return 2

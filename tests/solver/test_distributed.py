@@ -171,6 +171,15 @@ def test_distributed_without_a_broker_is_refused_and_builds_nothing(tmp_path):
     assert not any(tmp_path.rglob("*"))
 
 
+def test_public_only_is_refused_with_distributed(tmp_path):
+    """``--public-only`` builds in-process: with ``--distributed`` it is exit 2 with a message, and nothing is written."""
+    env = {**os.environ, "PHYSREG_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-m", "physreg", "build-suite", "pelvis-quick", "--distributed", "--public-only"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--public-only" in r.stderr
+    assert not any(tmp_path.rglob("*"))
+
+
 def test_unknown_case_of_a_subset_is_refused(broker, tmp_path):
     from solver.build_coordinator import build_suite_distributed
 

@@ -103,6 +103,22 @@ def test_rebuild_without_the_secret_gives_other_hidden_cases(built, tmp_path):
             assert np.array_equal(pa[cid][k], pb[cid][k]), (cid, k)
 
 
+def test_public_only_builds_the_full_builds_public_cases_and_no_hidden_split(built, tmp_path):
+    out, full, _ = built
+    res = suites.build_suite("tiny", tmp_path, progress=False, public_only=True)
+    assert not res["failed"] and [b["case_id"] for b in res["built"]] == \
+        [b["case_id"] for b in full["built"] if b["case_id"].startswith("tiny-c")]
+    assert res["suites"] == ["tiny"] and res["secret_source"].startswith("not built")
+    assert not (tmp_path / "tiny-test").exists()
+    pa, pb = _arrays(out, "tiny"), _arrays(tmp_path, "tiny")
+    assert pa.keys() == pb.keys() and len(pa) == 2
+    for cid in pa:
+        for k in pa[cid]:
+            assert np.array_equal(pa[cid][k], pb[cid][k]), (cid, k)
+    with open(next((tmp_path / "tiny").glob("*.h5")), "rb") as f:
+        assert b"suite_secret" not in f.read()
+
+
 def test_force_rebuild_reuses_the_stored_secret(built, tmp_path):
     out, _, _ = built
     import shutil
