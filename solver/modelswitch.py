@@ -103,7 +103,8 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
                              "prostate_mean_displacement_mm": float(umag_lin.mean()) if umag_lin is not None else None,
                              "solve": sol.solve}
     if faces is not None:
-        stats["pressure_load"] = "follower load on the deformed surface"
+        stats["pressure_load"] = ("follower load on the deformed surface (its mean over the lumen faces; the drawn "
+                                  "variation about it a dead load on the reference faces)")
     timings = dict(sol.timings, neo_hookean=time.perf_counter() - t0)
     solve = dict(sol.solve, iterations=info["cg_iterations"], relative_residual=info["relative_residual"],
                  model="neo-hookean", newton_iterations=info["newton_iterations"], load_steps=info["load_steps"])

@@ -63,8 +63,16 @@ class _Problem:
         mask[(3 * np.unique(model.tets)[:, None] + np.arange(3)).ravel()] = True
         mask[self.fixed] = False
         self.free = np.flatnonzero(mask)
-        p = np.asarray(pressure, dtype=np.float64)  # scalar, or one value per face
-        self.faces, self.pressure = faces, (p if p.ndim else float(p))
+        # A pressure per face is split into its mean, a follower load (over a closed cavity its load
+        # stiffness is symmetric, so the CG tangent is exact and Newton stays quadratic), and the rest, a
+        # dead load on the reference faces (the drawn variation over the wall, as the linear model applies
+        # it). A fully follower variation leaves an antisymmetric stiffness that CG cannot take: Newton then
+        # converged linearly and missed the full-load tolerance in 12 iterations (tiny-c00-exp2: 7 halvings).
+        p = np.asarray(pressure, dtype=np.float64)
+        self.faces, self.pressure, self.dead = faces, float(p.mean()) if p.ndim else float(p), None
+        if p.ndim and faces is not None:
+            from solver.fem import pressure_load
+            self.dead = pressure_load(model.nodes, faces, p - self.pressure)
         self._gather, self._nnz = None, -1
 
     def residual(self, u, t, st):
@@ -72,6 +80,8 @@ class _Problem:
         fi = self.model.internal_force(st)
         fe, Kp = (follower_pressure(self.model.nodes, u, self.faces, t * self.pressure)
                   if self.faces is not None else (None, None))
+        if self.dead is not None:
+            fe = fe + t * self.dead
         R = fi - fe if fe is not None else fi
         scale = np.linalg.norm(fi[self.fixed]) + (np.linalg.norm(fe) if fe is not None else 0.0)
         return R, scale, Kp
@@ -139,7 +149,8 @@ def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces
 
     ``fixed_dofs``/``fixed_vals``: Dirichlet dofs (3 node + comp) and their full-load values (mm);
     ``u_linear`` (N, 3): the linear solution at full load (the first predictor); ``faces`` (F, 3)
-    with ``pressure`` (kPa, scalar or one value per face): a follower pressure (orientation as solver.fem.pressure_load).
+    with ``pressure`` (kPa, scalar or one value per face): a follower pressure (orientation as solver.fem.pressure_load);
+    per face, its mean follows the deformed surface and the variation about it is a dead load on the reference faces.
     Raises NewtonError when a load step below ``settings.min_dt`` still fails, and
     FoldedFieldError at once when the prescribed data alone fold elements whose nodes are all
     prescribed (measured on pelvis-v1 ladder x4, 2 mm mesh: 33k fully prescribed wall elements,

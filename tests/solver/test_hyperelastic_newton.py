@@ -155,9 +155,9 @@ def test_folded_field_is_never_written(tmp_path):
 
 def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch):
     """exp2's bladder pressure, with a gradient over the wall, forced through the neo-Hookean path
-    (threshold lowered): the load follows the deformed lumen surface, equilibrium holds with the
-    drawn per-face pressure (not with its uniform mean: the gradient is kept), and the two models'
-    relative difference shrinks in proportion to the load."""
+    (threshold lowered): the mean pressure follows the deformed lumen surface and the drawn variation
+    is a dead load, equilibrium holds with both (the gradient is kept), Newton converges without a
+    failed step, and the two models' relative difference shrinks in proportion to the load."""
     from solver import modelswitch
     from solver.anatomy import build_anatomy
     from solver.levels import lame_per_element, solve_level
@@ -178,11 +178,14 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
     assert pf.shape == (len(m.faces["bladder_lumen"]),) and pf.min() < -0.45 * 1.2 and pf.max() > -0.45 * 0.8
     fi = nh.internal_force(nh.state(out.u))
     free = np.setdiff1d(np.arange(len(m.nodes)), sol.bc.fixed_nodes)
-    fe, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], pf)
+    faces = m.faces["bladder_lumen"]
+    fe_mean, _ = follower_pressure(m.nodes, out.u, faces, float(pf.mean()))   # the mean follows the wall,
+    fe = fe_mean + fem.pressure_load(m.nodes, faces, pf - pf.mean())           # the variation is a dead load
     R = (fi - fe).reshape(-1, 3)
     assert np.linalg.norm(R[free]) <= 1e-8 * np.linalg.norm(fe)
-    fe_mean, _ = follower_pressure(m.nodes, out.u, m.faces["bladder_lumen"], float(pf.mean()))
-    assert np.linalg.norm((fi - fe_mean).reshape(-1, 3)[free]) > 1e-2 * np.linalg.norm(fe)
+    assert np.linalg.norm((fi - fe_mean).reshape(-1, 3)[free]) > 1e-2 * np.linalg.norm(fe)  # the variation counts
+    info = st["nonlinear_solve"]
+    assert info["failed_steps"] == 0 and max(r["newton_iterations"] for r in info["steps"]) <= 8, info["steps"]
     rel = np.linalg.norm(out.u - sol.u) / np.linalg.norm(sol.u)
     # a tenth of the pressure: the models' relative difference is first order in the load
     anat = build_anatomy(sc)
