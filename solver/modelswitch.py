@@ -79,8 +79,7 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     faces, p = None, 0.0
     if sol.bc.info.get("kind") == "pressure":
         faces = m.faces["bladder_lumen"]
-        # the drawn pressure per face (its gradient too), as in the linear solve's load vector
-        p = (sol.bc.face_pressure if sol.bc.face_pressure is not None else float(sol.bc.info["pressure_kPa"]))
+        p = sol.bc.face_pressure  # the drawn pressure per face (its gradient too), as in the linear load vector
     s = newton_settings or NewtonSettings(linear=linear_settings)
     if model == "linear":
         require_unfolded(m.nodes, m.tets, sol.u, "linear field")
