@@ -173,6 +173,26 @@ def follower_pressure(nodes, u, faces, pressure_kPa) -> tuple[np.ndarray, sp.csr
     return f.ravel(), ((Kp + Kp.T) * 0.5).tocsr()
 
 
+def closed_surface(faces) -> bool:
+    """True when every edge of the triangles ``faces`` (F, 3) is shared by exactly two of them."""
+    faces = np.asarray(faces, dtype=np.int64)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    return bool(len(faces)) and bool(np.all(np.unique(edges, axis=0, return_counts=True)[1] == 2))
+
+
+def cavity_volume(nodes, u, faces) -> float:
+    """Volume (mm^3) enclosed by the deformed closed surface ``faces`` whose normals point into the
+    cavity (the orientation of solver.fem.pressure_load): V = -1/6 sum x0 . (x1 x x2).
+
+    Over a closed surface the follower force of a uniform pressure p (``follower_pressure``) is
+    p dV/du: the load is conservative, with potential -p V, and its symmetrized stiffness is the
+    Hessian of that potential. Newton's line search uses the total energy W - p V as its merit.
+    """
+    x = np.asarray(nodes, dtype=np.float64) + np.asarray(u, dtype=np.float64).reshape(-1, 3)
+    p = x[np.asarray(faces, dtype=np.int64)]
+    return float(-np.einsum("fi,fi->", p[:, 0], np.cross(p[:, 1], p[:, 2])) / 6.0)
+
+
 def det_f(nodes, tets, u) -> np.ndarray:
     """det F per element (M,) of the P1 field u (N, 3) on the reference mesh."""
     from solver.meshcheck import min_jacobian

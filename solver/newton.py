@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from pydantic import BaseModel, ConfigDict, Field
 
 from solver.amg import amg_hierarchy, node_blocked, preconditioner, rigid_body_modes
-from solver.hyperelastic import NeoHookean, follower_pressure
+from solver.hyperelastic import NeoHookean, cavity_volume, closed_surface, follower_pressure
 from solver.linsolve import ConvergenceError, SolverSettings, pcg, single_thread_blas
 
 log = logging.getLogger(__name__)
@@ -32,6 +32,11 @@ class NewtonSettings(BaseModel):
     rtol: float = 1e-8         # ||R_free|| <= rtol * (||reactions|| + ||f_ext||), at full load (linear CG: 1e-8)
     step_rtol: float = 1e-3    # the same at intermediate load steps (path points for the next predictor)
     max_iterations: int = 12   # Newton iterations per load step
+    # a step whose residual is still above stall_ratio x its first after stall_iterations is given up
+    # (halved) early: pelvis-quick c00-exp2's full first step was at 1.27 x its first residual after 3
+    # iterations and did not converge in 12; the steps that converged were below 0.11 by then
+    stall_iterations: int = 3
+    stall_ratio: float = 0.5
     first_dt: float = 1.0
     min_dt: float = 1.0 / 64
     max_steps: int = 64
@@ -73,7 +78,19 @@ class _Problem:
         if p.ndim and faces is not None:
             from solver.fem import pressure_load
             self.dead = pressure_load(model.nodes, faces, p - self.pressure)
+        # a uniform follower pressure on a closed cavity is conservative (potential -p V, solver.hyperelastic.
+        # cavity_volume), and so is the dead load: the line search then has the total energy as its merit
+        self.conservative = faces is None or closed_surface(faces)
         self._gather, self._nnz = None, -1
+
+    def energy(self, u, t, st) -> float:
+        """Total potential energy at load t: stored energy - t p V(u) - t f_dead . u (mJ); inf when folded."""
+        E = self.model.energy(st)
+        if self.faces is not None and np.isfinite(E):
+            E -= t * self.pressure * cavity_volume(self.model.nodes, u, self.faces)
+            if self.dead is not None:
+                E -= t * float(self.dead @ u)
+        return E
 
     def residual(self, u, t, st):
         """(R (3N,), reference scale) with R = f_int - f_ext; scale = ||reactions|| + ||f_ext||."""
@@ -190,9 +207,10 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
             dt = min(2.0 * dt, 1.0) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
         else:
             failures += 1
-            failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure")})
+            failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure", "residuals", "line_search")})
             log.info("load step to t=%.4f failed (%s); halving", t_new, rec.get("failure"))
-            dt *= 0.5
+            dt = 0.5 * (t_new - t)  # the step tried, which a doubled dt clipped at t = 1 may have made shorter
+
             if dt < s.min_dt:
                 break
     info = {"model": "neo-hookean", "load_steps": len(steps), "failed_steps": failures, "steps": steps,
@@ -236,6 +254,10 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
             return True, u, rec
         if it == s.max_iterations:
             break
+        if it == s.stall_iterations and rel > s.stall_ratio * rec["residuals"][0]:
+            rec["failure"] = (f"stalled: residual {rel:.2e} after {it} iterations, above {s.stall_ratio:g} x the "
+                              f"first ({rec['residuals'][0]:.2e})")
+            return False, u, rec
         A = _timed(times, "tangent", prob.condensed_tangent, st, Kp)
         eta = min(s.eta_max, max(rel, 1e-12))
         try:
@@ -246,10 +268,11 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
         rec["newton_iterations"] += 1
         alpha = 1.0
         # accept a step that keeps det F > 0 and decreases the residual norm or, for a conservative
-        # (Dirichlet-only) problem, satisfies Armijo on the stored energy, the problem's own merit:
-        # it grows without bound as det F -> 0, so it steers away from folding
-        conservative = prob.faces is None
-        E0 = prob.model.energy(st) if conservative else None
+        # problem (Dirichlet data, a dead load, a uniform follower pressure on a closed cavity), satisfies
+        # Armijo on the total energy, the problem's own merit: it grows without bound as det F -> 0, so it
+        # steers away from folding
+        conservative = prob.conservative
+        E0 = prob.energy(u, t, st) if conservative else None
         slope = float(R[prob.free] @ du) if conservative else None
         for _ in range(s.line_search_halvings + 1):
             ut = u.copy()
@@ -259,7 +282,7 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
                 Rt, sct, Kpt = _timed(times, "residual", prob.residual, ut, t, stt)
                 if np.linalg.norm(Rt[prob.free]) <= (1.0 - 1e-4 * alpha) * rn:
                     break
-                if conservative and slope < 0 and prob.model.energy(stt) <= E0 + 1e-4 * alpha * slope:
+                if conservative and slope < 0 and prob.energy(ut, t, stt) <= E0 + 1e-4 * alpha * slope:
                     break
             alpha *= 0.5
         else:

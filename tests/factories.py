@@ -331,3 +331,16 @@ def redis_client(url: str = REDIS_URL):
             pytest.fail(f"Redis not reachable at {url}: {exc}")
         pytest.skip(f"Redis not reachable at {url}: {exc}")
     return client
+
+
+def box_surface(p, t) -> np.ndarray:
+    """The boundary triangles (F, 3) of a tet mesh of a box, normals into the box (as if it were the
+    fluid's cavity, the orientation of solver.fem.pressure_load): a closed surface."""
+    faces = np.sort(np.concatenate([t[:, [1, 2, 3]], t[:, [0, 2, 3]], t[:, [0, 1, 3]], t[:, [0, 1, 2]]]), axis=1)
+    uniq, counts = np.unique(faces, axis=0, return_counts=True)
+    bf = uniq[counts == 1]
+    q = p[bf]
+    n = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
+    outward = np.einsum("fa,fa->f", n, q.mean(axis=1) - p.mean(axis=0)) > 0
+    bf[outward] = bf[outward][:, [0, 2, 1]]
+    return bf

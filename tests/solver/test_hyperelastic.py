@@ -5,9 +5,10 @@ from skfem import Basis, BilinearForm, ElementTetP1, ElementVector, LinearForm, 
 from skfem.helpers import ddot, det, grad, inv, mul, transpose
 
 from solver import fem
-from solver.hyperelastic import FoldedFieldError, NeoHookean, follower_pressure, require_unfolded
+from solver.hyperelastic import (FoldedFieldError, NeoHookean, cavity_volume, closed_surface, follower_pressure,
+                                 require_unfolded)
 
-from tests.factories import jittered_box
+from tests.factories import box_surface, jittered_box
 
 
 def _field(p, amp=0.15, seed=2):
@@ -102,20 +103,9 @@ def test_rigid_rotation_is_stress_free():
     assert abs(nh.energy(st)) <= 1e-10
 
 
-def _closed_surface(p, t):
-    faces = np.sort(np.concatenate([t[:, [1, 2, 3]], t[:, [0, 2, 3]], t[:, [0, 1, 3]], t[:, [0, 1, 2]]]), axis=1)
-    uniq, counts = np.unique(faces, axis=0, return_counts=True)
-    bf = uniq[counts == 1]
-    q = p[bf]
-    n = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0])
-    inward = np.einsum("fa,fa->f", n, q.mean(axis=1) - p.mean(axis=0)) > 0
-    bf[inward] = bf[inward][:, [0, 2, 1]]   # outward normals, as pressure_load expects
-    return bf
-
-
 def test_follower_pressure_force_and_stiffness():
     p, t = jittered_box(n=4)
-    faces = _closed_surface(p, t)
+    faces = box_surface(p, t)
     u = _field(p, amp=0.1)
     f, Kp = follower_pressure(p, u, faces, 2.0)
     assert np.allclose(f, fem.pressure_load(p + u, faces, 2.0))      # the load on the deformed surface
@@ -133,7 +123,7 @@ def test_follower_pressure_per_face():
     linear in the pressure, and the returned matrix is the symmetric part of -df/du (checked by
     central differences in two random directions)."""
     p, t = jittered_box(n=4)
-    faces = _closed_surface(p, t)
+    faces = box_surface(p, t)
     u = _field(p, amp=0.1)
     c = p[faces].mean(axis=1)
     pf = 2.0 * (1.0 + 0.05 * (c[:, 0] - 5.0))
@@ -154,6 +144,26 @@ def test_follower_pressure_per_face():
     assert abs(d1 @ (Kp @ d2) - sym) <= 1e-7 * abs(sym)
     with pytest.raises(ValueError, match="pressure per face"):
         follower_pressure(p, u, faces, pf[:-1])
+
+
+def test_cavity_volume_is_the_potential_of_a_uniform_follower_pressure():
+    """On a closed surface, f = p dV/du (central differences in two directions): a uniform follower
+    pressure is conservative, so Newton's line search may use the total energy. The volume is exact
+    for a rigid motion and for the rest box (normals out of the solid: V = -the solid's volume)."""
+    p, t = jittered_box(n=4)
+    faces = box_surface(p, t)
+    assert closed_surface(faces) and not closed_surface(faces[1:])
+    vol = np.abs(np.einsum("ia,ia->i", np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]), p[t[:, 3]] - p[t[:, 0]])).sum() / 6
+    assert cavity_volume(p, np.zeros_like(p), faces) == pytest.approx(vol, rel=1e-12)
+    c, s_ = np.cos(0.4), np.sin(0.4)
+    rot = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    assert cavity_volume(p, p @ rot.T + 3.0 - p, faces) == pytest.approx(vol, rel=1e-12)
+    u = _field(p, amp=0.1)
+    f, _ = follower_pressure(p, u, faces, 1.0)
+    h = 1e-6
+    for d in np.random.default_rng(3).normal(size=(2, u.size)):
+        dV = (cavity_volume(p, u.ravel() + h * d, faces) - cavity_volume(p, u.ravel() - h * d, faces)) / (2 * h)
+        assert dV == pytest.approx(f @ d, rel=1e-7)
 
 
 def test_folded_field_is_refused():

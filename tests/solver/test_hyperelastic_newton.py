@@ -7,7 +7,7 @@ from solver.hyperelastic import FoldedFieldError, NeoHookean
 from solver.modelswitch import DETF_THRESHOLD, STRAIN_THRESHOLD, model_decision
 from solver.newton import NewtonError, NewtonSettings, solve_neo_hookean
 
-from tests.factories import jittered_box
+from tests.factories import box_surface, jittered_box
 
 
 def _twist(p, angle, press):
@@ -46,6 +46,34 @@ def test_newton_converges_quadratically_to_equilibrium(twisted):
     assert any(b < 10 * a ** 1.7 for a, b in zip(tail, tail[1:]))           # the tangent is consistent
     assert info["amg_reuses"] >= 1 and info["amg_setups"] < info["newton_iterations"]
     assert np.abs(u - u_lin).max() > 0.3                                       # not the linear field
+
+
+def test_pressure_merit_is_the_total_energy_whose_gradient_is_the_residual():
+    """A uniform follower pressure on a closed cavity plus a dead load is conservative: the line
+    search's merit, W - t p V - t f_dead . u, has the residual as its gradient (central differences
+    in two directions, per-face pressure split into mean and variation). An open surface is not
+    conservative, and its merit is the residual norm alone."""
+    from solver.newton import _Problem
+
+    p, t = jittered_box(n=4)
+    faces = box_surface(p, t)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    nh = NeoHookean(p, t, lam, mu)
+    c = p[faces].mean(axis=1)
+    pf = -0.5 * (1.0 + 0.04 * (c[:, 1] - 5.0))
+    bot = np.flatnonzero(p[:, 2] < 1e-9)
+    dofs = (3 * bot[:, None] + np.arange(3)).ravel()
+    prob = _Problem(nh, dofs, np.zeros(dofs.size), faces, pf)
+    assert prob.conservative and prob.dead is not None
+    u = 0.05 * np.sin(p / 3.0).ravel()
+    u[dofs] = 0.0
+    h, tl = 1e-6, 0.7
+    R = prob.residual(u, tl, nh.state(u))[0]
+    for d in np.random.default_rng(4).normal(size=(2, u.size)):
+        d[dofs] = 0.0
+        dE = (prob.energy(u + h * d, tl, nh.state(u + h * d)) - prob.energy(u - h * d, tl, nh.state(u - h * d))) / (2 * h)
+        assert dE == pytest.approx(R @ d, rel=1e-6)
+    assert not _Problem(nh, dofs, np.zeros(dofs.size), faces[1:], pf[1:]).conservative
 
 
 def test_newton_failure_raises_with_report(twisted):
