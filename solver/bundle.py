@@ -16,7 +16,11 @@ import numpy as np
 
 from .grid import Grid
 
-FORMAT_VERSION = 2  # 2: stats carry truth_uncertainty_mm per region, box_sensitivity, discretization_estimate_kind
+# 2: stats carry truth_uncertainty_mm per region, box_sensitivity, discretization_estimate_kind
+# 3: a neo-Hookean pressure load is its mean over the lumen faces as a follower load plus the drawn variation
+#    as a dead load on the reference faces (stats.pressure_load says so); stats gain loads.face_pressure_kPa,
+#    loads.released_nodes and model_criteria.strain_volume
+FORMAT_VERSION = 3
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")
