@@ -38,6 +38,9 @@ class NewtonSettings(BaseModel):
     stall_iterations: int = 3
     stall_ratio: float = 0.5
     first_dt: float = 1.0
+    # a follower pressure starts at half the load: on pelvis-quick c00/c02 exp2 the full first step made
+    # no progress in 3 to 4 damped iterations (c00: none in 12)
+    first_dt_pressure: float = 0.5
     min_dt: float = 1.0 / 64
     max_steps: int = 64
     line_search_halvings: int = 10
@@ -190,7 +193,8 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
     amg = _Amg(prob, s)
     ulin = np.asarray(u_linear, dtype=np.float64).ravel()
     hist = [(0.0, np.zeros(model.n_dof))]
-    t, dt, steps, failures, failed = 0.0, min(s.first_dt, 1.0), [], 0, []
+    t, steps, failures, failed = 0.0, [], 0, []
+    dt = min(s.first_dt if faces is None else s.first_dt_pressure, 1.0)
     times = {"state": 0.0, "residual": 0.0, "tangent": 0.0}
     while t < 1.0 - 1e-12:
         if len(steps) + failures >= s.max_steps:

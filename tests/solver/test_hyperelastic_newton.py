@@ -210,7 +210,9 @@ def test_pressure_case_on_the_neo_hookean_path_uses_a_follower_load(monkeypatch)
     fe_mean, _ = follower_pressure(m.nodes, out.u, faces, float(pf.mean()))   # the mean follows the wall,
     fe = fe_mean + fem.pressure_load(m.nodes, faces, pf - pf.mean())           # the variation is a dead load
     R = (fi - fe).reshape(-1, 3)
-    assert np.linalg.norm(R[free]) <= 1e-8 * np.linalg.norm(fe)
+    # the solver's own tolerance: rtol x (||reactions|| + ||f_ext||)
+    scale = np.linalg.norm(fi.reshape(-1, 3)[sol.bc.fixed_nodes]) + np.linalg.norm(fe)
+    assert np.linalg.norm(R[free]) <= 1e-8 * scale
     assert np.linalg.norm((fi - fe_mean).reshape(-1, 3)[free]) > 1e-2 * np.linalg.norm(fe)  # the variation counts
     info = st["nonlinear_solve"]
     assert info["failed_steps"] == 0 and max(r["newton_iterations"] for r in info["steps"]) <= 8, info["steps"]
