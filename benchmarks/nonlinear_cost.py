@@ -92,6 +92,7 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
     from solver.hyperelastic import NeoHookean
     from solver.newton import NewtonSettings, solve_neo_hookean
     from solver.levels import lame_per_element, solve_level
+    from solver.modelswitch import pressure_load_of
     from solver.truth import truth_fields
 
     lin_runs, nh_runs = [], []
@@ -103,14 +104,17 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
             lam, mu = lame_per_element(sol.mesh, scene.materials)
             dofs, vals = sol.bc.fixed_dofs()
             nh = NeoHookean(sol.mesh.nodes, sol.mesh.tets, lam, mu)
-            u, info = solve_neo_hookean(nh, dofs, vals, sol.u, settings=NewtonSettings(linear=scene.solver_settings()))
+            faces, press = pressure_load_of(sol)  # a pressure case's load, as the model switch passes it
+            u, info = solve_neo_hookean(nh, dofs, vals, sol.u, faces=faces, pressure=press,
+                                        settings=NewtonSettings(linear=scene.solver_settings()))
             truth_fields(sol.mesh.nodes, sol.mesh.tets, u, anat.grid)
         lin_runs.append({"wall_s": c1.wall, "cpu_s": c1.cpu})
         nh_runs.append({"wall_s": c1.wall + c2.wall, "cpu_s": c1.cpu + c2.cpu})
     with _Clock() as c4:
-        solve_neo_hookean(nh, dofs, vals, sol.u, settings=NewtonSettings(linear=scene.solver_settings()))
+        solve_neo_hookean(nh, dofs, vals, sol.u, faces=faces, pressure=press,
+                          settings=NewtonSettings(linear=scene.solver_settings()))
     with _Clock() as c3:
-        _, info_fresh = solve_neo_hookean(nh, dofs, vals, sol.u,
+        _, info_fresh = solve_neo_hookean(nh, dofs, vals, sol.u, faces=faces, pressure=press,
                                           settings=NewtonSettings(linear=scene.solver_settings(), reuse_amg=False))
     steps = [{k: r[k] for k in ("t", "dt", "newton_iterations", "residuals", "line_search")} for r in info["steps"]]
     lin, nhb = _best(lin_runs), _best(nh_runs)

@@ -37,6 +37,14 @@ def region_node_means(mesh, values: np.ndarray) -> dict:
     return out
 
 
+def pressure_load_of(sol) -> tuple:
+    """(lumen faces, pressure per face kPa) of a pressure load's solution, (None, 0.0) otherwise: the
+    drawn pressure per face (its gradient too), as in the linear load vector."""
+    if sol.bc.info.get("kind") == "pressure":
+        return sol.mesh.faces["bladder_lumen"], sol.bc.face_pressure
+    return None, 0.0
+
+
 def model_decision(p99_strain: float, min_det_f: float) -> tuple[str, str]:
     """(model, reason) for a linear solution with this volume p99 principal strain and min det F."""
     over = []
@@ -76,10 +84,7 @@ def apply_model(sol, lam, mu, linear_settings, newton_settings=None):
     t0 = time.perf_counter()
     nh = NeoHookean(m.nodes, m.tets, lam, mu)
     dofs, vals = sol.bc.fixed_dofs()
-    faces, p = None, 0.0
-    if sol.bc.info.get("kind") == "pressure":
-        faces = m.faces["bladder_lumen"]
-        p = sol.bc.face_pressure  # the drawn pressure per face (its gradient too), as in the linear load vector
+    faces, p = pressure_load_of(sol)
     s = newton_settings or NewtonSettings(linear=linear_settings)
     if model == "linear":
         require_unfolded(m.nodes, m.tets, sol.u, "linear field")
