@@ -1,11 +1,13 @@
 """``physreg verify`` checks of the truth's error bar, on one case per experiment type (s0 exp1, s0 exp2).
 
-- ``discretization_estimate``: the shipped level's per-region estimate (solver/levels.py, uniform
-  levels, calibrated contraction) against a one-level-finer uniform solve. Per scored region, the ratio
-  of the actual mean difference |u_k - u_k+1| to the estimate must lie in [0.5, 2]: the estimate of
-  the finest level is d_k-1 F/(1-F) (F the calibrated contraction), so an exact contraction gives
-  1 - F (a test built for rates 1 to 2, F <= 0.5). Also reported: ``error_ratio``, the shipped
-  level's error as the finer solve sees it (d_k / (1 - F)) over the estimate.
+- ``discretization_estimate``: the shipped level's per-region estimate e_k (solver/levels.py, uniform
+  levels, calibrated contraction F) against a one-level-finer uniform solve, whose difference d_k =
+  |u_k - u_k+1| (region mean) it predicts: e_k = d_k-1 F/(1-F), and d_k = (1 - F) e_k if the
+  contraction holds. Passes when ``ratio`` = d_k / ((1 - F) e_k), the actual difference over the
+  predicted one, lies in [0.5, 2] in every region. The raw d_k / e_k (``difference_over_estimate``)
+  is reported beside it with its expected value 1 - F: a test of it against [0.5, 2] holds an exact
+  estimator only when F <= 0.5, and the bladder pressure's F = 0.68 gives 0.32 (pelvis-quick c00-exp2:
+  0.17 to 0.80 by region, while the predicted-difference ratio was 0.52 to 2.51).
   Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full: pelvis-v1 (2 mm voxels,
   shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
@@ -33,6 +35,12 @@ def _case(quick: bool, tag: str):
     return scene, build_anatomy(scene)
 
 
+def estimate_ratios(estimate: dict, actual: dict, F: float) -> tuple[dict, dict]:
+    """({region: actual d_k / predicted (1 - F) e_k}, {region: d_k / e_k}) for the regions with both."""
+    raw = {r: actual[r] / estimate[r] for r in estimate if r in actual and estimate[r] > 0}
+    return {r: v / (1.0 - F) for r, v in raw.items()}, raw
+
+
 def estimate_against_finer(scene, anat) -> dict:
     """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
     from solver.levels import (contraction_for, elastic_mask, field_difference, level_estimates, sample_solution,
@@ -50,19 +58,21 @@ def estimate_against_finer(scene, anat) -> dict:
     finer_sol = solve_level(uniform, anat, h / 2.0, targets)
     finer = sample_solution(finer_sol, anat.grid)
     diff = field_difference(shipped, finer, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
-    ratio = {r: diff[r]["mean"] / est[r] for r in est if r in diff and est[r] > 0}
-    # the error of the shipped level as the finer solve sees it (Richardson with the observed rate)
+    F, load_type = contraction_for(scene.load)
+    ratio, raw = estimate_ratios(est, {r: diff[r]["mean"] for r in diff if isinstance(diff[r], dict)}, F)
+    # the error of the shipped level as the finer solve sees it: d_k / (1 - F)
     k = [e["fine_voxels"] for e in rep["levels"]].index(h)
     diffs = [e["difference_to_next"] for e in rep["levels"][:k]] + [diff]
-    F, load_type = contraction_for(scene.load)
     seen = level_estimates(diffs, [False] * (k + 2), k, contraction=F)["regions"]
     lo, hi = RATIO_RANGE
     return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
             "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
             "estimate_mm": est, "kind": rep.get("kind"), "contraction": {"F": F, "load_type": load_type},
             "actual_difference_mm": {r: diff[r]["mean"] for r in est if r in diff},
-            "ratio": ratio, "ratio_range": list(RATIO_RANGE), "richardson_with_finer_mm": seen,
-            "error_ratio": {r: seen[r] / est[r] for r in ratio if r in seen},
+            "predicted_difference_mm": {r: (1.0 - F) * est[r] for r in ratio},
+            "ratio": ratio, "ratio_range": list(RATIO_RANGE), "ratio_kind": "actual difference / predicted (1 - F) x estimate",
+            "difference_over_estimate": raw, "difference_over_estimate_expected": 1.0 - F,
+            "richardson_with_finer_mm": seen,
             "passed": bool(ratio) and all(lo <= v <= hi for v in ratio.values()),
             "time_s": time.perf_counter() - t0, "_selection": sel, "_shipped": shipped}
 

@@ -150,3 +150,25 @@ def test_neo_hookean_patch_and_small_load_checks():
     assert p["passed"] and p["max_rel_error_interior"] <= 1e-10 and p["newton_iterations"] >= 2
     s = nhverify.small_load()
     assert s["passed"] and 1.8 <= s["rate"] <= 2.2
+
+
+def test_estimate_ratio_is_one_for_an_exact_geometric_contraction():
+    """Level differences that contract by exactly F: the estimate of the finest level is its true
+    error, the next difference is (1 - F) of it, so the verify ratio is 1 for any F, while the raw
+    difference over the estimate is 1 - F (0.32 at the bladder pressure's F = 0.68)."""
+    from solver.levels import level_estimates
+    from solver.verify_truth import RATIO_RANGE, estimate_ratios
+
+    for F in (0.21, 0.5, 0.68):
+        d = [{"domain": {"mean": 0.4 * F ** j}, "prostate": {"mean": 1.3 * F ** j}} for j in range(3)]
+        k = 2  # levels 0..2 solved (differences 0 and 1); the one-level-finer solve adds difference 2
+        est = level_estimates(d[:2], [False] * 3, k, contraction=F)["regions"]
+        truth = {r: d[2][r]["mean"] / (1.0 - F) for r in est}   # the sum of the differences still to come
+        assert est == pytest.approx(truth, rel=1e-12)
+        ratio, raw = estimate_ratios(est, {r: d[2][r]["mean"] for r in est}, F)
+        assert ratio == pytest.approx({r: 1.0 for r in est}, rel=1e-12)
+        assert raw == pytest.approx({r: 1.0 - F for r in est}, rel=1e-12)
+        lo, hi = RATIO_RANGE
+        # an estimator whose contraction is off by more than 2x fails the check
+        bad, _ = estimate_ratios(est, {r: 2.5 * d[2][r]["mean"] for r in est}, F)
+        assert all(not lo <= v <= hi for v in bad.values())
