@@ -6,8 +6,10 @@ tangent of the path at t = 0; later ones extrapolate the last two converged stat
 correction solves the condensed tangent by CG preconditioned with pyamg smoothed aggregation
 (rigid-body modes); the hierarchy of an earlier tangent is reused until CG needs more than
 ``rebuild_growth`` times the iterations it needed right after a setup. A backtracking line
-search keeps det F > 0 and decreases the residual (or, without a pressure load, the energy). Load steps grow after quick convergence and
-halve on failure; below ``min_dt`` a NewtonError is raised.
+search keeps det F > 0 and decreases the residual or, for a conservative load (Dirichlet data, a
+dead load, a uniform follower pressure on a closed cavity, whose potential is -p V), satisfies Armijo
+on the total energy. Load steps grow after quick convergence and halve on failure or when a step
+stalls; a pressure load starts at half the load; below ``min_dt`` a NewtonError is raised.
 """
 from __future__ import annotations
 
@@ -214,7 +216,6 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
             failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure", "residuals", "line_search")})
             log.info("load step to t=%.4f failed (%s); halving", t_new, rec.get("failure"))
             dt = 0.5 * (t_new - t)  # the step tried, which a doubled dt clipped at t = 1 may have made shorter
-
             if dt < s.min_dt:
                 break
     info = {"model": "neo-hookean", "load_steps": len(steps), "failed_steps": failures, "steps": steps,
