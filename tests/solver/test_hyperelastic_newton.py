@@ -85,6 +85,18 @@ def test_newton_failure_raises_with_report(twisted):
     assert exc.value.info["reached_t"] < 1.0 and exc.value.info["failed_steps"] >= 1
 
 
+def test_a_failed_step_is_never_tried_again_unchanged(twisted):
+    """After a quick step dt doubles and is clipped at t = 1; when that step fails, the retry halves
+    the step tried (0.5 -> 0.25), not the doubled dt, which would retry t = 1 from t = 0.5 again."""
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    u, info = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4))
+    tried = [(round(f["t"], 12), round(f["dt"], 12)) for f in info["failed"]]
+    assert tried == [(1.0, 0.5)], info["failed"]                 # the clipped step t 0.5 -> 1 failed once
+    assert [round(r["t"], 12) for r in info["steps"]] == [0.5, 0.75, 1.0]
+    assert info["failed"][0]["residuals"] and info["failed"][0]["failure"].startswith("no convergence")
+
+
 def test_load_steps_halve_when_the_linear_predictor_folds():
     """A 5 mm indentation of the 10 mm box's top with a lateral shear: the linear field folds."""
     p, t = jittered_box(n=9)
