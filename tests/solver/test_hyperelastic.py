@@ -149,7 +149,7 @@ def test_follower_pressure_per_face():
 def test_cavity_volume_is_the_potential_of_a_uniform_follower_pressure():
     """On a closed surface, f = p dV/du (central differences in two directions): a uniform follower
     pressure is conservative, so Newton's line search may use the total energy. The volume is exact
-    for a rigid motion and for the rest box (normals out of the solid: V = -the solid's volume)."""
+    for a rigid motion and for the rest box (its faces' normals point into it, so it is the cavity: V = its volume)."""
     p, t = jittered_box(n=4)
     faces = box_surface(p, t)
     assert closed_surface(faces) and not closed_surface(faces[1:])
