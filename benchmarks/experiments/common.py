@@ -27,7 +27,27 @@ def _summary(scores: dict) -> dict:
     return out
 
 
-def _child(conn, bundle: str, method: str, params: dict, noise_sd: float, seed: int) -> None:
+NOISE_MODELS = ("ct", "white")
+
+
+def added_noise(case, noise_sd: float, seed: int, model: str = "ct") -> np.ndarray:
+    """Noise of standard deviation ``noise_sd`` (HU) for the case's deformed image, float32 (Z,Y,X).
+
+    ``ct``: the case's own acquisition-noise model (``scene.image``: ramp-filtered noise power
+    spectrum, or Gaussian-correlated), as the phantom adds it to every image; ``white``: independent
+    per voxel. Each ``seed`` is its own realisation."""
+    from solver.anatomy import acquisition_noise
+    if model not in NOISE_MODELS:
+        raise ValueError(f"noise model {model!r}: use one of {NOISE_MODELS}")
+    rng, grid = np.random.default_rng(seed), case.truth.grid
+    if model == "white":
+        return acquisition_noise(grid.shape, grid, noise_sd, 0.0, rng, "white")
+    im = case.scene.get("image") or {}
+    return acquisition_noise(grid.shape, grid, noise_sd, float(im.get("noise_corr_mm", 0.0)), rng,
+                             im.get("noise_nps", "ramp"), float(im.get("noise_cutoff", 1.0)))
+
+
+def _child(conn, bundle: str, method: str, params: dict, noise_sd: float, seed: int, noise_model: str) -> None:
     try:
         import SimpleITK as sitk
 
@@ -36,8 +56,7 @@ def _child(conn, bundle: str, method: str, params: dict, noise_sd: float, seed: 
         case = LocalCase.open(bundle)
         deformed = case.deformed
         if noise_sd > 0:
-            arr = sitk.GetArrayFromImage(deformed)
-            arr = arr + np.random.default_rng(seed).normal(0.0, noise_sd, arr.shape).astype(np.float32)
+            arr = sitk.GetArrayFromImage(deformed) + added_noise(case, noise_sd, seed, noise_model)
             noisy = sitk.GetImageFromArray(arr)
             noisy.CopyInformation(deformed)
             deformed = noisy
@@ -55,12 +74,13 @@ def _child(conn, bundle: str, method: str, params: dict, noise_sd: float, seed: 
 
 
 def trial(bundle: str | os.PathLike, method: str, params: dict | None = None, timeout_s: float = 600.0,
-          noise_sd: float = 0.0, seed: int = 0) -> dict:
+          noise_sd: float = 0.0, seed: int = 0, noise_model: str = "ct") -> dict:
     """Run and score one (case, method, params) in a child process; always returns a record."""
     ctx = mp.get_context("fork")
     parent, child = ctx.Pipe(duplex=False)
     t0 = time.perf_counter()
-    proc = ctx.Process(target=_child, args=(child, str(bundle), method, params or {}, noise_sd, seed), daemon=True)
+    proc = ctx.Process(target=_child, args=(child, str(bundle), method, params or {}, noise_sd, seed, noise_model),
+                       daemon=True)
     proc.start()
     child.close()
     rec = {"status": "failed", "reason": "no result"}
@@ -76,6 +96,8 @@ def trial(bundle: str | os.PathLike, method: str, params: dict | None = None, ti
     if proc.is_alive():
         proc.kill()
     rec.update(method=method, case=Path(bundle).stem, noise_sd=noise_sd, wall_s=time.perf_counter() - t0)
+    if noise_sd > 0:
+        rec.update(noise_model=noise_model, noise_seed=seed)
     rec.setdefault("params", params or {})
     return rec
 

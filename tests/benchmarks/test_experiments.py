@@ -65,3 +65,43 @@ def test_stability_limit_is_the_first_failure_above_a_pass():
     lim = limits(rows)
     assert lim == {"failing": [0.5, 4.0, 8.0], "first_pass": 1.0, "breaks_at": 4.0, "reason": "folding"}
     assert limits([{"magnitude": 1.0, "failure": "x"}])["breaks_at"] is None
+
+
+def test_noise_of_the_ladder_has_its_sigma_its_own_realisation_per_seed_and_a_ct_spectrum(bundle):
+    """White noise is flat in frequency. The case's CT model (a ramp-filtered noise power spectrum with a
+    Hann cutoff, as filtered back-projection leaves it) is weak near zero frequency and near Nyquist.
+    Both have exactly the σ asked for, and each seed is its own realisation."""
+    import numpy as np
+
+    from benchmarks.experiments.common import added_noise
+    from benchmarks.local import LocalCase
+    case = LocalCase.open(bundle)
+
+    def shells(model):  # mean power in frequency shells, over 8 realisations: (low, mid, high) / mid
+        pw = np.mean([np.abs(np.fft.fftn(added_noise(case, 40.0, s, model))) ** 2 for s in range(8)], axis=0)
+        k = np.sqrt(sum(np.meshgrid(*[np.fft.fftfreq(n) ** 2 for n in pw.shape], indexing="ij", sparse=True)))
+        low, mid, high = (pw[(k > a) & (k < b)].mean() for a, b in ((0.0, 0.1), (0.2, 0.3), (0.5, 0.9)))
+        return low / mid, high / mid
+
+    for model in ("ct", "white"):
+        a, b = added_noise(case, 40.0, 1, model), added_noise(case, 40.0, 2, model)
+        assert a.shape == case.truth.grid.shape and a.std() == pytest.approx(40.0, rel=1e-4)
+        assert np.array_equal(a, added_noise(case, 40.0, 1, model))
+        assert abs(np.corrcoef(a.ravel(), b.ravel())[0, 1]) < 0.05
+    low, high = shells("ct")
+    assert low < 0.6 and high < 0.3
+    low, high = shells("white")
+    assert 0.8 < low < 1.25 and 0.8 < high < 1.25
+    with pytest.raises(ValueError, match="noise model"):
+        added_noise(case, 40.0, 1, "pink")
+
+
+def test_a_noise_level_fails_when_most_of_its_realisations_fail():
+    from benchmarks.experiments.stability import pooled
+    rows = [{"failure": f, "rel": r, "eps_abs": 5 * r, "truth_disp": 5.0, "runtime_s": 1.0}
+            for f, r in ((None, 0.3), ("prostate eps_abs", 0.6), (None, 0.4))]
+    one = pooled(rows, 25.0)
+    assert one["failure"] is None and one["failed_repeats"] == 1 and one["rel"] == 0.4
+    assert one["rel_range"] == [0.3, 0.6] and one["eps_abs"] == pytest.approx(2.0)
+    two = pooled(rows[1:2] * 2 + rows[:1], 50.0)
+    assert two["failure"].startswith("2 of 3 realisations failed: prostate eps_abs")
