@@ -7,7 +7,8 @@
     submissions uploaded by 16 concurrent clients; per submission the DB holds one row per
     (region, metric), the same count for all, ``attempts`` = 1, and the worker logs name it scored once.
 (b) throughput: N uploads queued first, then 1 worker started (then, afresh, 2); submissions per
-    second from the first ``started_at`` to the last ``finished_at`` the API reports; the ratio.
+    second from the first ``started_at`` to the last ``finished_at`` the API reports; the ratio. Also
+    the warm rate (``steady``), which leaves out each worker's first scoring (bundle load, masks).
     Both runs are checked as (a) too. Deliveries are counted: a worker's start republishes the queued
     rows only when the broker holds fewer messages than there are queued rows (service.worker), and the
     claim refuses any duplicate ("not claimable" in the log, counted).
@@ -185,7 +186,21 @@ def scoring_phase(n_workers: int, n_subs: int, size, args, tmp: Path, backlog: b
     return {"workers": n_workers, "backlog": backlog, "submissions": n_subs, "voxels": int(np.prod(size)),
             "upload_wall_s": upload_s, "scoring_span_s": span,
             "scores_per_s": len(scored) / span if scored and span else None,
+            "steady": steady_rate([datetime.fromisoformat(f["finished_at"]) for f in scored], n_workers),
             "check": check, "loadavg_start": load0, "loadavg_end": _load()}
+
+
+def steady_rate(finished: list, n_workers: int) -> dict:
+    """Warm throughput: scores per second after each worker's first scoring, which loads the bundle and
+    builds the region masks (about 2 s at 2.46 M voxels). Every worker starts on the queued backlog at
+    once, so the first ``n_workers`` completions are those first scorings; the rate counts the later
+    ones, from the ``n_workers``-th completion to the last."""
+    done = sorted(finished)
+    if len(done) <= n_workers:
+        return {"scores_per_s": None, "counted": 0, "span_s": None}
+    span = (done[-1] - done[n_workers - 1]).total_seconds()
+    n = len(done) - n_workers
+    return {"scores_per_s": n / span if span > 0 else None, "counted": n, "span_s": span}
 
 
 def _start_all(procs: list[Proc]) -> None:
@@ -278,7 +293,10 @@ def main(argv: list[str] | None = None) -> dict:
             res["a_exactly_once_2_workers"] = live
             res["b_scoring"] = {"one_worker": one, "two_workers": two,
                                 "ratio_2_over_1": (two["scores_per_s"] / one["scores_per_s"]
-                                                   if one["scores_per_s"] and two["scores_per_s"] else None)}
+                                                   if one["scores_per_s"] and two["scores_per_s"] else None),
+                                "steady_ratio_2_over_1": (two["steady"]["scores_per_s"] / one["steady"]["scores_per_s"]
+                                                          if one["steady"]["scores_per_s"]
+                                                          and two["steady"]["scores_per_s"] else None)}
             log.info("scoring: %.2f/s with 1 worker, %.2f/s with 2; exactly once: %s (live), %s, %s",
                      one["scores_per_s"] or 0, two["scores_per_s"] or 0, live["check"]["exactly_once"],
                      one["check"]["exactly_once"], two["check"]["exactly_once"])
