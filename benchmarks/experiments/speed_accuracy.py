@@ -3,7 +3,7 @@ smoothing σ), runtime on x against ε_abs in the prostate and over the domain o
 the Pareto front marked, and the service leaderboard's declared runtimes on the same chart.
 
     python -m benchmarks.experiments.speed_accuracy [--suite pelvis-quick] [--case ID ...] [--quick]
-        [--url URL] [--out results]
+        [--url URL | --ci-report ci_reference.json] [--out results] [--replot results/speed_accuracy.json]
 
 Better-direction of each axis comes from ``solver.scoring.METRICS`` (ε_abs: lower is better;
 runtime: lower is better). ``--url`` adds the live leaderboard's methods as stars.
@@ -123,11 +123,17 @@ def main(argv=None) -> int:
                     "(mean declared runtime and suite-mean ε_abs per method, as the CI's board showed them)")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default="results")
+    ap.add_argument("--replot", default=None, help="no new trials: the trials of this speed_accuracy.json, "
+                    "with the board of --url / --ci-report")
     args = ap.parse_args(argv)
-    cases = args.case or [case_id(args.suite, 0, "exp1")]
-    bundles = ensure_cases(args.data_dir, args.suite, cases)
-    records = []
-    for cid in cases:
+    if args.replot:
+        import json
+        old = json.loads(Path(args.replot).read_text())
+        cases, records = old["cases"], old["trials"]
+    else:
+        cases, records = args.case or [case_id(args.suite, 0, "exp1")], []
+        bundles = ensure_cases(args.data_dir, args.suite, cases)
+    for cid in ([] if args.replot else cases):
         for method, params in grid(args.quick):
             rec = trial(bundles[cid], method, params, timeout_s=args.timeout)
             records.append(rec)
