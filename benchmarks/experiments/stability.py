@@ -44,11 +44,13 @@ def suite_rungs(suite: str, data_dir: str) -> list[tuple[float, Path]]:
 def controlled_ladder(suite: str, data_dir: str, out: Path, scales) -> tuple[list, list]:
     """[(scale, bundle)] of one load pattern (the suite's ×4 draw) at every scale, and [(scale, reason)]
     of the builds that failed (above ×4 the first failure ends the ladder)."""
+    from solver.bundle import BundleReader
     from solver.pipeline import build_case, bundle_path
-    from solver.suites import suite_scenes
+    from solver.scene import Scene
     top_id = case_id(suite, 0, PATTERN_TAG)
     top_path = ensure_cases(data_dir, suite, [top_id])[top_id]
-    top = next(sc for sc in suite_scenes(suite) if sc.case_id == top_id)
+    with BundleReader(top_path) as b:  # the draw the bundle holds (a build may have drawn its load again)
+        top = Scene.model_validate(b.scene)
     rungs, invalid = [], []
     for s in sorted(scales):
         if s == 4.0:
