@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     if args.replot:
         import json
         old = json.loads(Path(args.replot).read_text())
-        cases, records = old["cases"], old["trials"]
+        cases, records, args.suite = old["cases"], old["trials"], old.get("suite", args.suite)
     else:
         cases, records = args.case or [case_id(args.suite, 0, "exp1")], []
         bundles = ensure_cases(args.data_dir, args.suite, cases)
