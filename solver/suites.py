@@ -202,14 +202,17 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     or its drawn data fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw
     its load (at most ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
 
-    ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built so far; the
-    caller adds this one.
+    When every draw stays above the threshold, the solvable draw with the lowest largest correlation is
+    shipped, with a warning (``stats["independence"]["shipped_draw"]``); when no draw is solvable, the
+    last error is raised. ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built
+    so far; the caller adds this one.
     """
     from .hyperelastic import FoldedFieldError
     from .newton import NewtonError
     from .pipeline import simulate
 
     unsolvable = []  # draws whose data no model solves without folding: redrawn like correlated ones
+    best, error, tried = None, None, []
     for draw in range(MAX_REDRAWS + 1):
         cand = sc if draw == 0 else redrawn(sc, draw, secret)
         try:
@@ -218,21 +221,30 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
             log.info("case %s (draw %d) cannot be solved without folding (%s): drawing its load again",
                      sc.case_id, draw, type(exc).__name__)
             unsolvable.append(f"draw {draw}: {exc}")
-            if draw == MAX_REDRAWS:
-                raise
+            error = exc
             continue
         corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
         worst = max(corr, key=corr.get) if corr else None
-        if worst is None or corr[worst] <= MAX_CORRELATION:
+        top = corr[worst] if worst else float("-inf")
+        tried.append(round(top, 4) if worst else None)
+        if best is None or top < best[0]:
+            best = (top, draw, case, cand, corr, worst)
+        if top <= MAX_CORRELATION:
             break
-        log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw,
-                 corr[worst], worst)
-    case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "max_correlation_with": worst,
-                                  "max_correlation": corr[worst] if worst else None, "compared_with": len(corr),
+        log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
+    if best is None:
+        raise error
+    top, shipped, case, cand, corr, worst = best
+    case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "shipped_draw": shipped,
+                                  "max_correlation_with": worst, "max_correlation": corr[worst] if worst else None,
+                                  "compared_with": len(corr), "draw_max_correlations": tried,
                                   "unsolvable_draws": unsolvable}
-    if worst is not None and corr[worst] > MAX_CORRELATION:
+    if worst is not None and top > MAX_CORRELATION:
         case.stats.setdefault("warnings", []).append(
-            f"field correlates {corr[worst]:.3f} with {worst} after {MAX_REDRAWS} redraws")
+            f"field correlates {top:.3f} with {worst} after {MAX_REDRAWS} redraws (the least correlated "
+            f"of the {len(tried)} solvable draws, draw {shipped}, is shipped)")
+        log.warning("case %s: every draw correlates above %.2f; shipping draw %d (%.3f with %s)", sc.case_id,
+                    MAX_CORRELATION, shipped, top, worst)
     return case, cand
 
 

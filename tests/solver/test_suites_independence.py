@@ -79,3 +79,42 @@ def test_every_case_has_its_own_noise_and_moves(fields):
     for case in fields.values():
         u = np.linalg.norm(case.forward, axis=-1)[case.valid]
         assert (u > 1.0).any(), case.case_id
+
+
+def test_when_every_draw_correlates_the_least_correlated_solvable_draw_is_shipped(monkeypatch):
+    """Draws are simulated until one correlates at most 0.9 with the cases already built. When none
+    does, the draw with the lowest largest correlation is shipped (not the last one), with a warning;
+    an unsolvable draw is skipped; with no solvable draw the error is raised."""
+    from types import SimpleNamespace
+
+    from solver import pipeline
+    from solver.newton import NewtonError
+
+    rng = np.random.default_rng(5)
+    base = rng.standard_normal((6, 5, 4, 3))
+    valid = np.ones((6, 5, 4), bool)
+    noise = rng.standard_normal((suites.MAX_REDRAWS + 1, 6, 5, 4, 3))
+
+    def field_with(c, k):  # correlation about c with base
+        return c * base + np.sqrt(1.0 - c * c) * noise[k]
+
+    def run(targets):
+        def fake(scene, progress=False):
+            k = scene.tags["draw"]
+            if targets[k] is None:
+                raise NewtonError("no", {})
+            return SimpleNamespace(case=SimpleNamespace(forward=field_with(targets[k], k), valid=valid, stats={}))
+        monkeypatch.setattr(pipeline, "simulate", fake)
+        sc = suites.split_scenes("pelvis-quick", "train")[0]
+        return suites.simulate_independent(sc, None, {"earlier": (base, valid)})
+
+    case, used = run([0.97, None, 0.93, 0.99, 0.96])
+    ind = case.stats["independence"]
+    assert used.tags["draw"] == 2 and ind["shipped_draw"] == 2 and ind["redraws"] == suites.MAX_REDRAWS
+    assert ind["max_correlation"] == pytest.approx(min(c for c in ind["draw_max_correlations"]), abs=1e-4)
+    assert 0.9 < ind["max_correlation"] < 0.96 and len(ind["unsolvable_draws"]) == 1
+    assert any("draw 2, is shipped" in w for w in case.stats["warnings"])
+    case, used = run([0.99, 0.2, 0.97, 0.99, 0.99])          # a passing draw ends the search
+    assert used.tags["draw"] == 1 and case.stats["independence"]["redraws"] == 1 and "warnings" not in case.stats
+    with pytest.raises(NewtonError):
+        run([None] * (suites.MAX_REDRAWS + 1))
