@@ -26,6 +26,11 @@ P_FILLING = 0.5          # the bladder fills or voids between the two scans
 GAS_MIN_SEPARATION_MM = 25.0
 PRESSURE_GRADIENT_MAX = 0.025  # 1/mm
 SHIFT_MM = np.array([3.0, 2.0, 1.0])  # largest bladder translation per axis (LR, AP, SI) at share 0.5
+# day-2 shape (draw_day2_load): largest bladder-dome lean (LR, AP mm), aspect factors, rectal bulge, gas pocket
+DAY2_LEAN_MM = (12.0, 10.0)
+DAY2_ASPECT = (0.85, 1.2)
+DAY2_RECTUM_LATERAL_MM = 6.0
+P_POCKET = 0.6
 
 
 def _amp(rng: np.random.Generator, nominal: float) -> float:
@@ -87,22 +92,38 @@ def draw_day2_load(rng: np.random.Generator, magnitude: float = 1.0):
     """(experiment 1 as the paper's section 3.1: a ``MatchLoad`` to the same patient redrawn at a drawn day-2
     filling, tags). Needs ``scene.MatchLoad`` (see ``match_available``).
 
-    The bladder fills (60 %) or voids by 20 to 80 mL from the day-1 volume of ``scene.Filling``; the
-    rectum distends by 4 to 12 mm over 40 to 90 mm centred -15 to +30 mm from the prostate, with a
-    drawn gas fraction and gas/stool pattern; ``magnitude`` is the load's scale.
+    The bladder fills (60 %) or voids by 20 to 80 mL from the day-1 volume of ``scene.Filling``, and
+    takes a day-2 shape of its own: its dome leans by up to ``DAY2_LEAN_MM`` (LR, AP: more often
+    anterior, where the abdominal wall gives) and its aspect changes by a factor in
+    ``DAY2_ASPECT`` per axis. The rectum distends by 4 to 12 mm over 40 to 90 mm centred -15 to
+    +30 mm from the prostate, bulging up to ``DAY2_RECTUM_LATERAL_MM`` to one side, with a drawn
+    gas fraction and gas/stool pattern; in ``P_POCKET`` of the draws a shorter gas pocket (or an
+    emptied stretch) sits elsewhere along it. ``magnitude`` is the load's scale.
+
+    Why the shape: with volume alone, every filling of every patient moved the bladder the same
+    way, and pelvis-v1's hidden exp1 draws correlated 0.93 to 0.96 with a public one.
     """
     from .scene import Filling, MatchLoad
 
     day1 = Filling()
     filling = bool(rng.uniform() < 0.6)
     dv = (1.0 if filling else -1.0) * float(rng.uniform(20.0, 80.0))
+    pocket = bool(rng.uniform() < P_POCKET)
+    lean = (float(rng.uniform(-1.0, 1.0) * DAY2_LEAN_MM[0]), float(rng.uniform(-1.0, 0.4) * DAY2_LEAN_MM[1]))
     day2 = Filling(bladder_volume_ml=float(np.clip(day1.bladder_volume_ml + dv, 40.0, 600.0)),
                    rectum_distension_mm=float(rng.uniform(4.0, 12.0)),
                    rectum_distension_center_mm=float(rng.uniform(-15.0, 30.0)),
                    rectum_distension_length_mm=float(rng.uniform(40.0, 90.0)),
-                   rectum_gas=float(rng.uniform(0.05, 0.6)), content_seed=int(rng.integers(0, 2**31 - 1)))
+                   rectum_gas=float(rng.uniform(0.05, 0.6)), content_seed=int(rng.integers(0, 2**31 - 1)),
+                   bladder_lean_mm=lean,
+                   bladder_aspect=tuple(float(v) for v in rng.uniform(*DAY2_ASPECT, 3)),
+                   rectum_lateral_mm=float(rng.uniform(-1.0, 1.0) * DAY2_RECTUM_LATERAL_MM),
+                   rectum_pocket_mm=float(rng.uniform(-3.0, 6.0)) if pocket else 0.0,
+                   rectum_pocket_center_mm=float(rng.uniform(-20.0, 50.0)),
+                   rectum_pocket_length_mm=float(rng.uniform(15.0, 35.0)))
     return MatchLoad(day2=day2, scale=float(magnitude)), {"bladder": "filling" if filling else "voiding",
-                                                          "rectal_content": "day-2 anatomy"}
+                                                          "rectal_content": "day-2 anatomy",
+                                                          "gas_pocket": pocket}
 
 
 def draw_for(kind: str):

@@ -133,6 +133,14 @@ class Filling(_Model):
     ``rectum_distension_mm`` grows the rectal radius over a smooth bump centred
     ``rectum_distension_center_mm`` above the prostate centre (the posterior wall stays on the
     mesorectal fat, so the anterior wall moves anteriorly by twice the radius change).
+
+    The day's shape (all zero or one on day 1, drawn on day 2 by ``solver.load_draws.draw_day2_load``):
+    a bladder does not fill as a scaled copy of itself. Bowel loops and the sigmoid press on its dome,
+    so it leans (``bladder_lean_mm``: LR, AP shift of the dome over its neck, which stays) and
+    changes aspect (``bladder_aspect``: LR, AP, SI factors on the patient's own; the volume is
+    kept). A distended rectum bulges to one side (``rectum_lateral_mm``: LR shift of its centreline
+    over the distension bump), and gas collects in a shorter pocket elsewhere along it
+    (``rectum_pocket_mm`` of radius change, negative where the lumen has emptied).
     """
     bladder_volume_ml: float = Field(150.0, ge=20.0, le=700.0)
     rectum_distension_mm: float = Field(0.0, ge=-5.0, le=15.0)
@@ -140,6 +148,20 @@ class Filling(_Model):
     rectum_distension_length_mm: float = Field(60.0, gt=10.0, le=200.0)
     rectum_gas: float = Field(0.2, ge=0.0, le=1.0)     # mean fraction of the lumen holding gas
     content_seed: int = Field(0, ge=0)                 # pattern of gas and stool along the rectum
+    bladder_lean_mm: tuple[float, float] = (0.0, 0.0)  # LR, AP shift of the dome over the neck
+    bladder_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)  # LR, AP, SI factors on the patient's aspect
+    rectum_lateral_mm: float = Field(0.0, ge=-15.0, le=15.0)
+    rectum_pocket_mm: float = Field(0.0, ge=-5.0, le=10.0)
+    rectum_pocket_center_mm: float = Field(30.0, ge=-40.0, le=80.0)
+    rectum_pocket_length_mm: float = Field(20.0, gt=5.0, le=100.0)
+
+    @model_validator(mode="after")
+    def _check_shape(self):
+        if any(abs(v) > 25.0 for v in self.bladder_lean_mm):
+            raise ValueError(f"bladder_lean_mm {self.bladder_lean_mm}: each shift must lie within +-25 mm")
+        if any(not 0.5 <= v <= 2.0 for v in self.bladder_aspect):
+            raise ValueError(f"bladder_aspect {self.bladder_aspect}: each factor must lie in [0.5, 2]")
+        return self
 
 
 class SyntheticAnatomy(_Model):

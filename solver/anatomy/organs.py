@@ -5,12 +5,16 @@
 - bladder: outer ellipsoid of the urine volume plus a wall of uniform thickness; its base
   (bladder neck) rests ``bladder_gap_mm`` above the prostate base, its posterior wall on the
   seminal vesicles / rectum, so filling grows it superiorly, anteriorly and laterally, and
-  presses the base down by ``BASE_DESCENT_MM_PER_100ML`` (clipped to +-4 mm);
+  presses the base down by ``BASE_DESCENT_MM_PER_100ML`` (clipped to +-4 mm); the day's shape
+  (``Filling.bladder_lean_mm``, ``bladder_aspect``) leans the dome over the fixed neck (a shear
+  growing from 0 at the neck to the full lean at the dome) and changes the aspect at a kept volume;
 - rectum: elliptic cross-sections (LR 1.15 r, AP 0.9 r) along a curved centreline: the anal canal
   runs down and back from the anorectal junction below the prostate apex, the rectum climbs
   along the sacral concavity on its mesorectal fat, the rectosigmoid drifts left. The posterior
   wall stays where the patient's mesorectum puts it; a distension bump of the filling grows the
-  radius, so the anterior wall moves anteriorly by twice the radius change.
+  radius, so the anterior wall moves anteriorly by twice the radius change; the day's
+  ``rectum_lateral_mm`` shifts the centreline sideways over that bump, and ``rectum_pocket_mm``
+  widens (or narrows) a shorter stretch elsewhere.
 """
 from __future__ import annotations
 
@@ -68,6 +72,7 @@ def bladder_outer(x: np.ndarray, pt: Patient, filling, gap_mm: float, wall_mm: f
     v_out = filling.bladder_volume_ml * 1000.0 * (1.0 + 3.0 * wall_mm / 30.0)  # lumen + wall, ~30 mm radius
     fill = np.clip(filling.bladder_volume_ml / 300.0, 0.2, 1.5)
     aspect = pt.bladder_shape * np.array([1.0, 1.0, 0.65 + 0.35 * fill])      # an emptier bladder is flatter
+    aspect = aspect * np.asarray(filling.bladder_aspect, float)  # the day's shape
     k = np.cbrt(v_out / (4.0 / 3.0 * np.pi * np.prod(aspect)))
     a = k * aspect
     descent = float(np.clip(BASE_DESCENT_MM_PER_100ML * (filling.bladder_volume_ml - 150.0) / 100.0, -4.0, 4.0))
@@ -78,6 +83,9 @@ def bladder_outer(x: np.ndarray, pt: Patient, filling, gap_mm: float, wall_mm: f
     d = x - c
     h = np.clip((x[..., 2] - z_neck) / (1.85 * a[2]), 0.0, 1.0)
     d[..., 1] -= neck_shift_y * (1.0 - 0.7 * h)
+    lean = filling.bladder_lean_mm   # the dome leans, the neck stays
+    d[..., 0] -= lean[0] * h
+    d[..., 1] -= lean[1] * h
     zs = np.where(d[..., 2] < 0, a[2] * 0.85, a[2])          # flattened base
     m = (d[..., 0] / a[0]) ** 2 + (d[..., 1] / a[1]) ** 2 + (d[..., 2] / zs) ** 2 <= 1.0
     return m, {"centre_mm": c.tolist(), "semi_axes_mm": a.tolist(), "base_descent_mm": descent,
@@ -93,7 +101,10 @@ def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np
     r0 = 7.0 + (pt.rect_amp_r - 7.0) * canal - 3.5 * upper
     bump = np.exp(-0.5 * ((z - (pt.pc[2] + filling.rectum_distension_center_mm))
                           / (0.5 * filling.rectum_distension_length_mm)) ** 2)
-    r = np.maximum(r0 + filling.rectum_distension_mm * bump * canal, 3.0)
+    pocket = np.exp(-0.5 * ((z - (pt.pc[2] + filling.rectum_pocket_center_mm))
+                            / (0.5 * filling.rectum_pocket_length_mm)) ** 2)
+    r = np.maximum(r0 + (filling.rectum_distension_mm * bump
+                         + filling.rectum_pocket_mm * pocket) * canal, 3.0)
     # posterior wall on the mesorectum, following the sacral curve; at the prostate the empty (day-1
     # nominal) rectum's anterior wall lies ``gap_mm`` behind the prostate; the canal turns down and back
     y_ref = pt.pc[1] + pt.pa[1] + pt.rect_gap + 1.8 * pt.rect_amp_r
@@ -102,7 +113,8 @@ def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np
                     - sacrum_front_y(np.asarray(pt.pc[2]), pt.sacrum_y0) - 0.9 * pt.rect_amp_r + 7.0 + 0.7 * (z_ar - z))
     y_post = canal * y_post_rect + (1.0 - canal) * np.maximum(y_post_canal, y_post_rect - 10.0)
     yc = y_post - 0.9 * r
-    xc = pt.rect_x0 + 7.0 * np.clip((z - 45.0) / 40.0, 0.0, None)
+    xc = pt.rect_x0 + 7.0 * np.clip((z - 45.0) / 40.0, 0.0, None) \
+        + filling.rectum_lateral_mm * bump * canal   # the distension bulges to one side
     return xc, yc, r
 
 

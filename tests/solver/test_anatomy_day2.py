@@ -99,3 +99,48 @@ def test_imported_anatomy_has_no_generator_day2(tmp_path):
     imp = Scene.model_validate(d)
     with pytest.raises(ValueError, match="synthetic generator"):
         build_day2(imp)
+
+
+def test_the_days_shape_leans_the_dome_over_a_fixed_neck_and_bulges_the_rectum_to_one_side():
+    """Day 2 is not a scaled day 1: the dome leans (the neck stays), the aspect changes at a kept volume,
+    the rectal distension bulges sideways and a gas pocket widens the lumen where it is drawn."""
+    grid = GridSpec(size=(96, 72, 88), spacing=(2.0, 2.0, 2.0))
+
+    def anat(**day2):
+        sc = Scene(case_id="d2", grid=grid, anatomy={"kind": "synthetic", "seed": 0},
+                   load=day2_load(None, {"bladder_volume_ml": 220.0, "rectum_distension_mm": 8.0, **day2}),
+                   mesh=MeshSettings(coarse_voxels=8, levels=[2.0], select_level=False))
+        return build_day2(sc)
+
+    x = grid.to_grid().voxel_centers()
+    plain, lean = anat(), anat(bladder_lean_mm=(12.0, -8.0))
+    blad = lambda a: np.isin(a.labels, (L.BLADDER, L.BLADDER_LUMEN))  # noqa: E731
+    zb = x[blad(plain)][:, 2]
+    lo, hi = np.quantile(zb, [0.1, 0.9])
+
+    def centroid(a, top):
+        m = blad(a) & ((x[..., 2] >= hi) if top else (x[..., 2] <= lo))
+        return x[m].mean(axis=0)
+    dome = centroid(lean, True) - centroid(plain, True)
+    neck = centroid(lean, False) - centroid(plain, False)
+    assert dome[0] > 0.6 * 12.0 and dome[1] < -0.6 * 8.0       # the dome went where it leans (+x, anterior)
+    assert np.abs(neck[:2]).max() < 2.0                         # the neck did not (a voxel's worth)
+    assert abs(blad(lean).sum() / blad(plain).sum() - 1.0) < 0.03
+
+    wide = anat(bladder_aspect=(1.2, 1.0, 0.9))
+    ext = lambda a, k: np.ptp(x[a.labels == L.BLADDER_LUMEN][:, k])  # noqa: E731
+    assert ext(wide, 0) > ext(plain, 0) + 4.0 and ext(wide, 2) < ext(plain, 2)
+    vol = lambda a: (a.labels == L.BLADDER_LUMEN).sum()  # noqa: E731
+    assert abs(vol(wide) / vol(plain) - 1.0) < 0.03              # same urine, another shape
+
+    side = anat(rectum_lateral_mm=6.0)
+    pocket = anat(rectum_pocket_mm=5.0, rectum_pocket_center_mm=50.0, rectum_pocket_length_mm=20.0)
+    pt, _ = draw_patient(0, ShapeParams())
+    zc = pt.pc[2] + Filling(rectum_distension_mm=8.0).rectum_distension_center_mm   # the bump's centre
+    sl = np.abs(x[..., 2] - zc) <= 4.0
+    rect = lambda a: np.isin(a.labels, (L.RECTUM, L.RECTUM_LUMEN)) & sl  # noqa: E731
+    assert x[rect(side)][:, 0].mean() - x[rect(plain)][:, 0].mean() > 0.6 * 6.0
+    at = np.abs(x[..., 2] - (pt.pc[2] + 50.0)) <= 4.0
+    lumen = lambda a, m: ((a.labels == L.RECTUM_LUMEN) & m).sum()  # noqa: E731
+    assert lumen(pocket, at) > 1.3 * lumen(plain, at)
+    assert abs(lumen(pocket, sl) / lumen(plain, sl) - 1.0) < 0.1     # far from the pocket: as before

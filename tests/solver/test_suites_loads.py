@@ -125,5 +125,16 @@ def test_day2_draws_when_the_generator_has_them():
     day1 = Filling().bladder_volume_ml
     assert all(20.0 <= abs(l.day2.bladder_volume_ml - day1) <= 80.0 for l in loads)
     assert len({l.day2.content_seed for l in loads}) == 20
+    # the day-2 shape is drawn too, within its stated bounds (solver.load_draws)
+    from solver.load_draws import DAY2_ASPECT, DAY2_LEAN_MM, DAY2_RECTUM_LATERAL_MM
+    lean = np.array([l.day2.bladder_lean_mm for l in loads])
+    aspect = np.array([l.day2.bladder_aspect for l in loads])
+    assert (np.abs(lean) <= DAY2_LEAN_MM).all() and (lean[:, 1] <= 0.4 * DAY2_LEAN_MM[1]).all()
+    assert np.ptp(lean[:, 0]) > DAY2_LEAN_MM[0] and np.ptp(lean[:, 1]) > 0.5 * DAY2_LEAN_MM[1]
+    assert ((aspect >= DAY2_ASPECT[0]) & (aspect <= DAY2_ASPECT[1])).all() and aspect.std(axis=0).min() > 0.05
+    lat = np.array([l.day2.rectum_lateral_mm for l in loads])
+    assert (np.abs(lat) <= DAY2_RECTUM_LATERAL_MM).all() and (lat > 0).any() and (lat < 0).any()
+    pockets = [l.day2.rectum_pocket_mm for l in loads]
+    assert 0 < sum(p != 0.0 for p in pockets) < 20
     exp1 = [s for s in split_scenes("pelvis-quick", "train") if s.tags["case"] == "exp1"]
     assert all(s.load.kind == "match" for s in exp1)
