@@ -20,7 +20,9 @@ from .grid import Grid
 # 3: a neo-Hookean pressure load is its mean over the lumen faces as a follower load plus the drawn variation
 #    as a dead load on the reference faces (stats.pressure_load says so); stats gain loads.face_pressure_kPa,
 #    loads.released_nodes and model_criteria.strain_volume
-FORMAT_VERSION = 3
+# 4: the scene's day-2 Filling gains its shape (bladder_lean_mm, bladder_aspect, rectum_lateral_mm, rectum_pocket_*;
+#    a reader of 3 refuses such scenes), stats.independence gains shipped_draw and draw_max_correlations
+FORMAT_VERSION = 4
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")
