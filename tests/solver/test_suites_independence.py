@@ -1,9 +1,10 @@
-"""Cases of a suite are independent: no two truth fields correlate above 0.9.
+"""Cases of a suite are independent: no two truth fields correlate above 0.9, across both splits.
 
 The public split's draws do not depend on the suite's grid (solver.suites), so a suite of three
 anatomies on a small 4 mm ROI with one mesh level simulates the very loads and anatomies of the
 public pelvis-quick / pelvis-v1 split, fast, through the procedure build_suite ships them with
-(a case too close to an earlier one gets its load drawn again).
+(a case too close to an earlier one gets its load drawn again). Its hidden split is keyed by a
+secret of this test's own (any secret draws other patients and loads of the same kind).
 """
 import itertools
 
@@ -14,20 +15,22 @@ from solver import suites
 from solver.scene import GridSpec, MeshSettings
 
 MAX_CORRELATION = 0.9
+TEST_SECRET = "independence-test-secret"   # this test's hidden split only; not a server's
 
 
 @pytest.fixture(scope="module")
 def fields():
     spec = suites.SuiteSpec(grid=GridSpec(size=(40, 30, 36), spacing=(4.0, 4.0, 4.0)),
                             mesh=MeshSettings(coarse_voxels=4, levels=[1.0], select_level=False),
-                            n_train=3, n_test=0)
+                            n_train=3, n_test=3)
     mp = pytest.MonkeyPatch()
     mp.setitem(suites.SUITES, "tiny", spec)
     try:
-        scenes = suites.split_scenes("tiny", "train")
+        public = suites.split_scenes("tiny", "train")
+        scenes = public + suites.split_scenes("tiny", "test", TEST_SECRET)
     finally:
         mp.undo()
-    assert [(s.anatomy, s.load, s.seed) for s in scenes] == \
+    assert [(s.anatomy, s.load, s.seed) for s in public] == \
         [(s.anatomy, s.load, s.seed) for s in suites.split_scenes("pelvis-quick", "train")]
     out, accepted = {}, {}
     from solver.hyperelastic import FoldedFieldError
@@ -35,7 +38,7 @@ def fields():
 
     for sc in scenes:
         try:
-            case, used = suites.simulate_independent(sc, None, accepted)
+            case, used = suites.simulate_independent(sc, TEST_SECRET if sc.split == "test" else None, accepted)
         except (FoldedFieldError, NewtonError):
             assert suites.is_upper_ladder_rung(sc), sc.case_id  # as build_suite: only upper rungs may drop out
             continue
@@ -57,9 +60,13 @@ def test_no_two_cases_correlate_above_threshold(fields):
     corr = {(i, j): suites.field_correlation(fields[i].forward, fields[i].valid, fields[j].forward, fields[j].valid)
             for i, j in itertools.combinations(sorted(fields), 2)}
     worst = max(corr, key=corr.get)
-    # 15 scenes; at most the upper ladder rungs past the model's limit drop out (the fixture checks which)
-    assert 12 <= len(fields) <= 15 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
-    assert {"tiny-c00-exp1", "tiny-c01-exp2", "tiny-c02-exp1"} <= set(fields)
+    # 30 scenes; at most the upper ladder rungs past the model's limit drop out (the fixture checks which)
+    assert 24 <= len(fields) <= 30 and corr[worst] < MAX_CORRELATION, (worst, corr[worst])
+    assert {"tiny-c00-exp1", "tiny-c01-exp2", "tiny-c02-exp1", "tiny-test-c00-exp1", "tiny-test-c02-exp1"} <= set(fields)
+    # across the splits too: every hidden exp1 against every public one (pelvis-v1's hidden exp1 did not, once)
+    exp1 = lambda split: [c for c in fields if c.endswith("-exp1") and c.startswith("tiny-test") == split]  # noqa: E731
+    cross = [corr[tuple(sorted((a, b)))] for a in exp1(True) for b in exp1(False)]
+    assert len(cross) == 9 and max(cross) < MAX_CORRELATION, cross
     for case in fields.values():  # what each case records about it
         ind = case.stats["independence"]
         assert ind["threshold"] == MAX_CORRELATION and ind["redraws"] <= suites.MAX_REDRAWS
