@@ -148,7 +148,7 @@ class Filling(_Model):
     rectum_distension_length_mm: float = Field(60.0, gt=10.0, le=200.0)
     rectum_gas: float = Field(0.2, ge=0.0, le=1.0)     # mean fraction of the lumen holding gas
     content_seed: int = Field(0, ge=0)                 # pattern of gas and stool along the rectum
-    bladder_lean_mm: tuple[float, float] = (0.0, 0.0)  # LR, AP shift of the dome over the neck
+    bladder_lean_mm: tuple[float, float] = (0.0, 0.0)  # LR (x), AP (y; -y is anterior) shift of the dome over the neck
     bladder_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)  # LR, AP, SI factors on the patient's aspect
     rectum_lateral_mm: float = Field(0.0, ge=-15.0, le=15.0)
     rectum_pocket_mm: float = Field(0.0, ge=-5.0, le=10.0)
