@@ -127,6 +127,10 @@ class ShapeParams(_Model):
     variation: float = Field(0.12, ge=0.0, le=0.4)     # relative per-seed jitter of sizes / positions
 
 
+_Lean = Annotated[float, Field(ge=-25.0, le=25.0)]   # mm
+_Aspect = Annotated[float, Field(ge=0.5, le=2.0)]
+
+
 class Filling(_Model):
     """Bladder and rectum filling on one day (solver/anatomy/organs.py); the rest of the patient is fixed.
 
@@ -148,20 +152,12 @@ class Filling(_Model):
     rectum_distension_length_mm: float = Field(60.0, gt=10.0, le=200.0)
     rectum_gas: float = Field(0.2, ge=0.0, le=1.0)     # mean fraction of the lumen holding gas
     content_seed: int = Field(0, ge=0)                 # pattern of gas and stool along the rectum
-    bladder_lean_mm: tuple[float, float] = (0.0, 0.0)  # LR (x), AP (y; -y is anterior) shift of the dome over the neck
-    bladder_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)  # LR, AP, SI factors on the patient's aspect
+    bladder_lean_mm: tuple[_Lean, _Lean] = (0.0, 0.0)  # LR (x), AP (y; -y is anterior) shift of the dome over the neck
+    bladder_aspect: tuple[_Aspect, _Aspect, _Aspect] = (1.0, 1.0, 1.0)  # LR, AP, SI factors on the patient's aspect
     rectum_lateral_mm: float = Field(0.0, ge=-15.0, le=15.0)
     rectum_pocket_mm: float = Field(0.0, ge=-5.0, le=10.0)
     rectum_pocket_center_mm: float = Field(30.0, ge=-40.0, le=80.0)
     rectum_pocket_length_mm: float = Field(20.0, gt=5.0, le=100.0)
-
-    @model_validator(mode="after")
-    def _check_shape(self):
-        if any(abs(v) > 25.0 for v in self.bladder_lean_mm):
-            raise ValueError(f"bladder_lean_mm {self.bladder_lean_mm}: each shift must lie within +-25 mm")
-        if any(not 0.5 <= v <= 2.0 for v in self.bladder_aspect):
-            raise ValueError(f"bladder_aspect {self.bladder_aspect}: each factor must lie in [0.5, 2]")
-        return self
 
 
 class SyntheticAnatomy(_Model):

@@ -99,10 +99,10 @@ def rectum_geometry(z: np.ndarray, pt: Patient, filling) -> tuple[np.ndarray, np
     canal = 1.0 / (1.0 + np.exp(-(z - z_ar) / 5.0))          # 0 in the anal canal, 1 above
     upper = 1.0 / (1.0 + np.exp(-(z - (z_ar + 75.0)) / 10.0))
     r0 = 7.0 + (pt.rect_amp_r - 7.0) * canal - 3.5 * upper
-    bump = np.exp(-0.5 * ((z - (pt.pc[2] + filling.rectum_distension_center_mm))
-                          / (0.5 * filling.rectum_distension_length_mm)) ** 2)
-    pocket = np.exp(-0.5 * ((z - (pt.pc[2] + filling.rectum_pocket_center_mm))
-                            / (0.5 * filling.rectum_pocket_length_mm)) ** 2)
+    def stretch(centre_mm, length_mm):  # smooth bump along the rectum, centred relative to the prostate
+        return np.exp(-0.5 * ((z - (pt.pc[2] + centre_mm)) / (0.5 * length_mm)) ** 2)
+    bump = stretch(filling.rectum_distension_center_mm, filling.rectum_distension_length_mm)
+    pocket = stretch(filling.rectum_pocket_center_mm, filling.rectum_pocket_length_mm)
     r = np.maximum(r0 + (filling.rectum_distension_mm * bump
                          + filling.rectum_pocket_mm * pocket) * canal, 3.0)
     # posterior wall on the mesorectum, following the sacral curve; at the prostate the empty (day-1
