@@ -12,8 +12,8 @@ first-order error with the discretization's, so d(1, 0.5) / d(2, 1) ranged 0.14 
 pelvis-quick c00 exp1 (and 0.58 to 2.98 on exp2, with bones still changing geometry below a voxel),
 and the old estimate's ratio to a one-level-finer solve's difference was 0.14 to 2.98 by region. Instead the finest
 level's error is the sum of the differences still to come, each F times the one before (F/(1-F) x
-the last one), with one contraction F per load type fitted on one case and checked on another
-(``CALIBRATION``); a coarser level's error is its difference to the finest plus that. The coarsest
+the last one), with a contraction F per load type and region fitted on 6 anatomies no suite serves
+and checked on the public ones (``CONTRACTION``, ``CALIBRATION``); a coarser level's error is its difference to the finest plus that. The coarsest
 level whose worst region estimate is within ``scene.discretization_tol_mm`` and whose mesh materials
 agree with the voxel labels (organ Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the
 finest is shipped and the report's ``warning`` says so.
@@ -32,21 +32,67 @@ from solver.loads import BoundaryConditions, boundary_conditions
 from solver.mesh import PelvisMesh, build_mesh, mesh_label_dice
 
 SCORED_REGIONS = ("prostate", "bladder", "rectum")
-# Contraction F = d_k+1 / d_k of the per-region mean differences between successive uniform levels,
-# fitted once per load type (geometric mean over the scored regions) on pelvis-quick c00 with levels
-# 2, 1 and 0.5 voxels (8/4/2 mm): see CALIBRATION. The finest level's error is F/(1-F) x its last difference.
-CONTRACTION = {"dirichlet": 0.21, "pressure": 0.68}
-DEFAULT_CONTRACTION = max(CONTRACTION.values())
-CALIBRATION = {
-    "fitted_on": {"dirichlet": "pelvis-quick-c00-exp1", "pressure": "pelvis-quick-c00-exp2"},
-    "levels_voxels": [2.0, 1.0, 0.5],
-    "statistic": "geometric mean over domain and every labelled region of d(1, 0.5) / d(2, 1)",
-    # per-region range of that ratio on the fitting case (a ratio test passes if within [F/2, 2F])
-    "range_on_fit": {"dirichlet": [0.136, 0.385], "pressure": [0.346, 1.665]},
-    # the check on another anatomy, pelvis-quick c01: its own geometric mean and per-region range
-    "check": {"case": "pelvis-quick-c01", "dirichlet": {"geo_mean": 0.233, "range": [0.170, 0.399]},
-              "pressure": {"geo_mean": 0.836, "range": [0.414, 1.689]}},
+# Contraction F = d(k, k+1) / d(k-1, k) of the per-region mean differences between successive uniform
+# levels (2, 1 and 0.5 voxels), per load type and region: the geometric mean over 6 anatomies that no
+# served suite uses (the hidden split's generator keyed by the public strings in CALIBRATION), checked
+# on the public pelvis-quick cases (python -m benchmarks.contraction_fit). One F per load type was
+# fitted before; it put pelvis-quick c00-exp1's prostate at 0.37 of its next difference (its own ratio
+# 0.078 against F = 0.21) and c00-exp2's rectus abdominis at 2.5. Regions of a load type range 0.14 to
+# 0.40 (surface data) and 0.49 to 1.7 (pressure) in F, so one F cannot hold them all.
+# A ratio >= 1 (differences that do not shrink: the bladder wall, one or two elements thick, locks in
+# bending under the pressure) has no geometric tail; it is capped at F_MAX, an error bar of 9x the
+# last difference, which is then a floor rather than an estimate (``capped`` in CALIBRATION).
+F_MAX = 0.9
+CONTRACTION = {  # F per region, capped at F_MAX (benchmarks/contraction_fit.py prints this table)
+    "dirichlet": {"bladder": 0.395, "domain": 0.224, "fat": 0.16, "gluteus": 0.262, "iliopsoas": 0.201,
+                  "ischiorectal_fat": 0.166, "levator_ani": 0.194, "mesorectal_fat": 0.256,
+                  "obturator_internus": 0.201, "pelvic_fat": 0.231, "pelvic_floor": 0.163,
+                  "periprostatic_fat": 0.223, "prostate": 0.144, "rectoprostatic_fascia": 0.318,
+                  "rectum": 0.279, "rectus_abdominis": 0.205, "soft_tissue": 0.205},
+    "pressure": {"bladder": 0.9, "domain": 0.856, "fat": 0.614, "gluteus": 0.517, "iliopsoas": 0.9,
+                 "ischiorectal_fat": 0.648, "levator_ani": 0.594, "mesorectal_fat": 0.85,
+                 "obturator_internus": 0.494, "pelvic_fat": 0.9, "pelvic_floor": 0.833,
+                 "periprostatic_fat": 0.9, "prostate": 0.9, "rectoprostatic_fascia": 0.9, "rectum": 0.9,
+                 "rectus_abdominis": 0.9, "soft_tissue": 0.8},
 }
+CALIBRATION = {
+    "command": "python -m benchmarks.contraction_fit --suite pelvis-quick",
+    "levels_voxels": [2.0, 1.0, 0.5],
+    "fitted_on": "pelvis-quick-test-c00..c02 exp1 / exp2 keyed by 'calibration-A' and 'calibration-B' (6 anatomies)",
+    "statistic": "geometric mean over the fit cases of d(1, 0.5) / d(2, 1), per region, capped at F_MAX",
+    "checked_on": "pelvis-quick-c00..c02 exp1 / exp2 (public, held out)",
+    # the held-out (case, region) pairs whose own ratio lies within [F/2, 2F] (what verify tests on c00)
+    "check_in_range": {"dirichlet": "49 of 51 (c02: pelvic_floor 2.07, rectoprostatic_fascia 0.40)",
+                       "pressure": "51 of 51"},
+    # regions whose fitted ratio reached F_MAX (geometric mean >= 0.9; the fit range beside it)
+    "capped": {"pressure": {"bladder": [0.74, 1.10], "iliopsoas": [0.57, 1.61], "pelvic_fat": [0.73, 1.23],
+                            "periprostatic_fat": [0.51, 2.10], "prostate": [0.65, 3.21],
+                            "rectoprostatic_fascia": [0.83, 3.02], "rectum": [0.52, 1.49],
+                            "rectus_abdominis": [0.68, 2.12]}},
+}
+
+
+@dataclass(frozen=True)
+class Contraction:
+    """The contraction F of one load type: per region, and ``default`` for a region not fitted (the
+    largest fitted F: never a smaller error bar)."""
+    load_type: str
+    per_region: dict
+    default: float
+
+    def of(self, region: str) -> float:
+        """F of ``region`` (``default`` if it was not fitted)."""
+        return float(self.per_region.get(region, self.default))
+
+    @classmethod
+    def uniform(cls, F: float) -> "Contraction":
+        """One F for every region."""
+        return cls("uniform", {}, float(F))
+
+    def to_dict(self) -> dict:
+        """JSON-ready: the table, its default, the cap and the calibration record."""
+        return {"load_type": self.load_type, "F": dict(self.per_region), "default_F": self.default,
+                "F_max": F_MAX, "calibration": CALIBRATION}
 
 
 @dataclass
@@ -150,10 +196,18 @@ def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, score
     return out
 
 
-def contraction_for(load) -> tuple[float, str]:
-    """(contraction F, load type) for a load: Dirichlet surface data (match, surface) or a pressure."""
+def contraction_for(load) -> tuple[Contraction, str]:
+    """(contraction, load type) for a load: Dirichlet surface data (match, surface) or a pressure."""
     kind = "pressure" if getattr(load, "kind", None) == "pressure" else "dirichlet"
-    return CONTRACTION[kind], kind
+    table = CONTRACTION[kind]
+    return Contraction(kind, dict(table), max(table.values())), kind
+
+
+def as_contraction(contraction) -> Contraction:
+    """A ``Contraction`` from one (a float: the same F for every region; None: F_MAX)."""
+    if isinstance(contraction, Contraction):
+        return contraction
+    return Contraction.uniform(F_MAX if contraction is None else float(contraction))
 
 
 def _region_estimate(d, ok: list[int], k: int, F: float) -> tuple[float, str] | None:
@@ -163,33 +217,34 @@ def _region_estimate(d, ok: list[int], k: int, F: float) -> tuple[float, str] | 
         return None
     last = usable[-1]                      # the finest uniform pair: e_last+1 = d_last F / (1 - F)
     tail = d(last) * F / (1.0 - F)
+    capped = " (capped: this region's differences do not shrink at these levels)" if F >= F_MAX else ""
     if k > last:
         kind = (f"finest: last difference (levels {last}-{last + 1}, 0-based) x F/(1-F), F = {F:g}"
                 if k == last + 1 else f"carried from level {last + 1} (a local level refines no surroundings)")
-        return float(tail), kind
+        return float(tail), kind + capped
     between = [d(j) for j in range(k, last + 1) if j in usable]
-    return float(sum(between) + tail), f"differences to the finest level + its error (F = {F:g})"
+    return float(sum(between) + tail), f"differences to the finest level + its error (F = {F:g})" + capped
 
 
 def level_estimates(diffs: list[dict], local: list[bool], k: int, coarse: list[bool] | None = None,
-                    contraction: float | None = None) -> dict:
+                    contraction: Contraction | float | None = None) -> dict:
     """Estimated mean error of level k per region, from the differences between uniform levels.
 
     ``diffs[j]`` is ``field_difference`` of levels j and j+1; ``local[j]`` says level j is refined only
     near the prostate (its comparisons speak for no region). With the last uniform difference d_L and
-    the calibrated contraction F (``CONTRACTION``; each further difference F times the one before), the
+    the region's calibrated contraction F (``CONTRACTION``; each further difference F times the one before), the
     finest level's error is the sum of the differences still to come, e_L+1 = d_L F / (1 - F) (Richardson
     with 2^-p = F), and a coarser level's is e_k = d_k + ... + d_L + e_L+1. ``coarse`` is accepted and
     not used: the contraction was fitted on levels that cross the voxel size (module doc).
     """
-    F = DEFAULT_CONTRACTION if contraction is None else float(contraction)
+    C = as_contraction(contraction)
     out = {"regions": {}, "kind": {}}
     names = {r for dj in diffs for r, v in dj.items() if isinstance(v, dict)}
     ok = [j for j in range(len(diffs)) if not local[j + 1] and not local[j]]
     for r in ["domain"] + sorted(names - {"domain"}):
         def d(j):
             return diffs[j][r]["mean"] if 0 <= j < len(diffs) and r in diffs[j] else None
-        est = _region_estimate(d, ok, k, F)
+        est = _region_estimate(d, ok, k, C.of(r))
         if est is not None:
             out["regions"][r], out["kind"][r] = est
     if out["regions"]:
@@ -241,7 +296,7 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
     local = [False] * len(levels)
     coarse = [h > 1.0 for h in levels]
     F, load_type = contraction_for(load or scene.load)
-    report["contraction"] = {"F": F, "load_type": load_type, "calibration": CALIBRATION}
+    report["contraction"] = F.to_dict()
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []
     elastic = elastic_mask(anat.labels, scene.materials)

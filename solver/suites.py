@@ -56,6 +56,10 @@ LADDER = (0.5, 2.0, 4.0)
 SECRET_ENV = "PHYSREG_SUITE_SECRET"
 MAX_CORRELATION = 0.9   # no two truth fields of a suite (both splits) correlate above this
 MAX_REDRAWS = 4         # load redraws of a case before it is shipped with a warning
+# experiment 1 moves the prostate as the paper's did (Table 1: about 9 to 10 mm; issue 6 asks a mean
+# of 5 to 12 mm): a day-2 draw (match load) whose shipped prostate mean |u| falls outside is redrawn.
+# Measured before this rule on pelvis-v1 (both splits): 7.85, 4.20, 3.66 (public), 6.27, 5.33, 6.75 mm.
+EXP1_PROSTATE_MM = (5.0, 12.0)
 
 
 class SuiteSecretError(ValueError):
@@ -197,14 +201,24 @@ def default_out_dir() -> Path:
     return Path(os.environ.get("PHYSREG_DATA_DIR", "./data")) / "cases"
 
 
+def motion_in_range(sc: Scene, stats: dict) -> bool:
+    """Whether a case's prostate motion is what its experiment asks: for experiment 1 (a match load),
+    a prostate mean |u| within ``EXP1_PROSTATE_MM``; any motion for the other cases."""
+    if getattr(sc.load, "kind", None) != "match":
+        return True
+    u = stats.get("prostate_mean_displacement_mm")
+    return u is not None and EXP1_PROSTATE_MM[0] <= u <= EXP1_PROSTATE_MM[1]
+
+
 def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
-    or its drawn data fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw
-    its load (at most ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
+    its prostate motion is outside its experiment's range (``motion_in_range``), or its drawn data
+    fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw its load (at most
+    ``MAX_REDRAWS`` times). Returns (CaseBundle, scene used).
 
-    When every draw stays above the threshold, the solvable draw with the lowest largest correlation is
-    shipped, with a warning (``stats["independence"]["shipped_draw"]``); when no draw is solvable, the
-    last error is raised. ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built
+    When no draw meets both rules, the solvable draw that best does is shipped (motion in range
+    first, then the lowest largest correlation), with a warning (``stats["independence"]["shipped_draw"]``);
+    when no draw is solvable, the last error is raised. ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built
     so far; the caller adds this one.
     """
     from .hyperelastic import FoldedFieldError
@@ -212,7 +226,7 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     from .pipeline import simulate
 
     unsolvable = []  # draws whose data no model solves without folding: redrawn like correlated ones
-    best, error, tried = None, None, []
+    best, error, tried, motion = None, None, [], []
     for draw in range(MAX_REDRAWS + 1):
         cand = sc if draw == 0 else redrawn(sc, draw, secret)
         try:
@@ -226,19 +240,30 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
         corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
         worst = max(corr, key=corr.get) if corr else None
         top = corr[worst] if worst else float("-inf")
+        moves = motion_in_range(cand, case.stats)
         tried.append(round(top, 4) if worst else None)
-        if best is None or top < best[0]:
-            best = (top, draw, case, cand, corr, worst)
-        if top <= MAX_CORRELATION:
+        motion.append(round(float(case.stats.get("prostate_mean_displacement_mm") or 0.0), 3))
+        if best is None or (not moves, top) < (not best[6], best[0]):
+            best = (top, draw, case, cand, corr, worst, moves)
+        if top <= MAX_CORRELATION and moves:
             break
-        log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
+        if not moves:
+            log.info("case %s (draw %d) moves the prostate %.2f mm, outside %s: drawing its load again",
+                     sc.case_id, draw, motion[-1], EXP1_PROSTATE_MM)
+        else:
+            log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
     if best is None:
         raise error
-    top, shipped, case, cand, corr, worst = best
+    top, shipped, case, cand, corr, worst, moves = best
     case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "shipped_draw": shipped,
                                   "max_correlation_with": worst, "max_correlation": corr[worst] if worst else None,
                                   "compared_with": len(corr), "draw_max_correlations": tried,
-                                  "unsolvable_draws": unsolvable}
+                                  "draw_prostate_mean_mm": motion, "unsolvable_draws": unsolvable}
+    if not moves:
+        lo, hi = EXP1_PROSTATE_MM
+        case.stats.setdefault("warnings", []).append(
+            f"no solvable draw moves the prostate a mean of {lo:g} to {hi:g} mm (draws: {motion} mm); "
+            f"draw {shipped} is shipped")
     if worst is not None and top > MAX_CORRELATION:
         case.stats.setdefault("warnings", []).append(
             f"field correlates {top:.3f} with {worst} after {MAX_REDRAWS} redraws (the least correlated "

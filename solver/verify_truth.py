@@ -1,13 +1,12 @@
 """``physreg verify`` checks of the truth's error bar, on one case per experiment type (s0 exp1, s0 exp2).
 
 - ``discretization_estimate``: the shipped level's per-region estimate e_k (solver/levels.py, uniform
-  levels, calibrated contraction F) against a one-level-finer uniform solve, whose difference d_k =
+  levels, contraction F calibrated per load type and region) against a one-level-finer uniform solve, whose difference d_k =
   |u_k - u_k+1| (region mean) it predicts: e_k = d_k-1 F/(1-F), and d_k = (1 - F) e_k if the
   contraction holds. Passes when ``ratio`` = d_k / ((1 - F) e_k), the actual difference over the
   predicted one, lies in [0.5, 2] in every region. The raw d_k / e_k (``difference_over_estimate``)
   is reported beside it with its expected value 1 - F: a test of it against [0.5, 2] holds an exact
-  estimator only when F <= 0.5, and the bladder pressure's F = 0.68 gives 0.32 (pelvis-quick c00-exp2:
-  0.17 to 0.80 by region, while the predicted-difference ratio was 0.52 to 2.51).
+  estimator only when F <= 0.5, and the bladder pressure's F of 0.5 to 0.9 gives 0.1 to 0.5.
   Quick mode: pelvis-quick (4 mm voxels, shipped 4 mm, finer 2 mm); full: pelvis-v1 (2 mm voxels,
   shipped 2 mm, finer 1 mm).
 - ``box_sensitivity``: mean |u_M - u_M+32| per region when the mechanical box grows 32 mm on every
@@ -35,10 +34,13 @@ def _case(quick: bool, tag: str):
     return scene, build_anatomy(scene)
 
 
-def estimate_ratios(estimate: dict, actual: dict, F: float) -> tuple[dict, dict]:
-    """({region: actual d_k / predicted (1 - F) e_k}, {region: d_k / e_k}) for the regions with both."""
+def estimate_ratios(estimate: dict, actual: dict, contraction) -> tuple[dict, dict]:
+    """({region: actual d_k / predicted (1 - F) e_k}, {region: d_k / e_k}) for the regions with both,
+    F the region's contraction (a ``solver.levels.Contraction`` or one float for all)."""
+    from solver.levels import as_contraction
+    C = as_contraction(contraction)
     raw = {r: actual[r] / estimate[r] for r in estimate if r in actual and estimate[r] > 0}
-    return {r: v / (1.0 - F) for r, v in raw.items()}, raw
+    return {r: v / (1.0 - C.of(r)) for r, v in raw.items()}, raw
 
 
 def estimate_against_finer(scene, anat) -> dict:
@@ -67,11 +69,13 @@ def estimate_against_finer(scene, anat) -> dict:
     lo, hi = RATIO_RANGE
     return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
             "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
-            "estimate_mm": est, "kind": rep.get("kind"), "contraction": {"F": F, "load_type": load_type},
+            "estimate_mm": est, "kind": rep.get("kind"),
+            "contraction": {"load_type": load_type, "F": {r: F.of(r) for r in est}},
             "actual_difference_mm": {r: diff[r]["mean"] for r in est if r in diff},
-            "predicted_difference_mm": {r: (1.0 - F) * est[r] for r in ratio},
+            "predicted_difference_mm": {r: (1.0 - F.of(r)) * est[r] for r in ratio},
             "ratio": ratio, "ratio_range": list(RATIO_RANGE), "ratio_kind": "actual difference / predicted (1 - F) x estimate",
-            "difference_over_estimate": raw, "difference_over_estimate_expected": 1.0 - F,
+            "difference_over_estimate": raw,
+            "difference_over_estimate_expected": {r: 1.0 - F.of(r) for r in raw},
             "richardson_with_finer_mm": seen,
             "passed": bool(ratio) and all(lo <= v <= hi for v in ratio.values()),
             "time_s": time.perf_counter() - t0, "_selection": sel, "_shipped": shipped}

@@ -38,14 +38,47 @@ def test_local_levels_speak_for_no_region():
     assert carried["regions"] == est["regions"] and "carried" in carried["kind"]["prostate"]
 
 
-def test_the_contraction_follows_the_load_type():
-    from solver.levels import CALIBRATION, CONTRACTION, contraction_for
+def test_the_contraction_follows_the_load_type_and_the_region():
+    from solver.levels import CALIBRATION, CONTRACTION, F_MAX, contraction_for
     from solver.scene import MatchLoad, PressureLoad, SurfaceLoad
-    assert contraction_for(PressureLoad()) == (CONTRACTION["pressure"], "pressure")
+    C, kind = contraction_for(PressureLoad())
+    assert kind == "pressure" and C.of("prostate") == CONTRACTION["pressure"]["prostate"]
     assert contraction_for(SurfaceLoad())[1] == contraction_for(MatchLoad())[1] == "dirichlet"
-    assert all(0.0 < F < 1.0 for F in CONTRACTION.values())
-    for kind, (lo, hi) in CALIBRATION["range_on_fit"].items():  # the fitted F lies inside what it was fitted on
-        assert lo <= CONTRACTION[kind] <= hi
+    for kind, table in CONTRACTION.items():
+        assert all(0.0 < F <= F_MAX for F in table.values())
+        C, _ = contraction_for(PressureLoad() if kind == "pressure" else SurfaceLoad())
+        # a region the fit never saw gets the largest F of its load type: never a smaller error bar
+        assert C.of("a-region-not-fitted") == max(table.values())
+        # the regions recorded as capped are exactly those at F_MAX
+        assert set(CALIBRATION["capped"].get(kind, {})) == {r for r, F in table.items() if F >= F_MAX}
+    # the surface data's regions contract faster than the pressure's, region by region
+    assert all(CONTRACTION["dirichlet"][r] < CONTRACTION["pressure"][r] for r in CONTRACTION["dirichlet"])
+
+
+def test_the_table_covers_every_scored_tissue_of_the_pelvis():
+    from solver import labels as L
+    from solver.levels import CONTRACTION
+    from solver.suites import split_scenes
+    scene = split_scenes("pelvis-quick", "train")[0]
+    elastic = {L.PELVIS_LABELS[lid] for lid, m in scene.materials.items() if m.role == "elastic"
+               and lid in L.PELVIS_LABELS}
+    assert {"prostate", "bladder", "rectum", "levator_ani", "mesorectal_fat"} <= elastic
+    for table in CONTRACTION.values():
+        assert elastic | {"domain"} <= set(table)
+
+
+def test_each_region_uses_its_own_contraction():
+    from solver.levels import Contraction
+    Fs = {"prostate": 0.15, "bladder": 0.4, "domain": 0.25}
+    e = {r: [0.5 * F ** k for k in range(3)] for r, F in Fs.items()}
+    d = _diffs([{r: e[r][k] - e[r][k + 1] for r in Fs} for k in range(2)])
+    C = Contraction("dirichlet", Fs, max(Fs.values()))
+    est = level_estimates(d, [False] * 3, 2, contraction=C)
+    assert est["regions"] == pytest.approx({r: e[r][2] for r in Fs}, rel=1e-12)
+    # one F for all regions misses the two whose contraction differs from it
+    one = level_estimates(d, [False] * 3, 2, contraction=0.25)["regions"]
+    assert one["domain"] == pytest.approx(e["domain"][2]) and one["prostate"] > 1.5 * e["prostate"][2]
+    assert one["bladder"] < 0.6 * e["bladder"][2]
 
 
 def test_every_region_in_the_differences_gets_an_estimate():

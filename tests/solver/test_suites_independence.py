@@ -71,6 +71,9 @@ def test_no_two_cases_correlate_above_threshold(fields):
         ind = case.stats["independence"]
         assert ind["threshold"] == MAX_CORRELATION and ind["redraws"] <= suites.MAX_REDRAWS
         assert ind["max_correlation"] is None or ind["max_correlation"] <= MAX_CORRELATION
+    exp1 = [c for c in fields.values() if c.case_id.endswith("-exp1")]
+    moved = [c.stats["prostate_mean_displacement_mm"] for c in exp1]
+    assert len(exp1) == 6 and all(suites.EXP1_PROSTATE_MM[0] <= u <= suites.EXP1_PROSTATE_MM[1] for u in moved), moved
     # the redraw is what keeps it so: a load drawn again is another load
     sc = suites.split_scenes("pelvis-quick", "train")[0]
     assert suites.redrawn(sc, 1).load != sc.load and suites.redrawn(sc, 1).tags["draw"] == 1
@@ -105,12 +108,13 @@ def test_when_every_draw_correlates_the_least_correlated_solvable_draw_is_shippe
     def field_with(c, k):  # correlation about c with base
         return c * base + np.sqrt(1.0 - c * c) * noise[k]
 
-    def run(targets):
+    def run(targets, motions=None):
         def fake(scene, progress=False):
             k = scene.tags["draw"]
             if targets[k] is None:
                 raise NewtonError("no", {})
-            return SimpleNamespace(case=SimpleNamespace(forward=field_with(targets[k], k), valid=valid, stats={}))
+            stats = {"prostate_mean_displacement_mm": 7.0 if motions is None else motions[k]}
+            return SimpleNamespace(case=SimpleNamespace(forward=field_with(targets[k], k), valid=valid, stats=stats))
         monkeypatch.setattr(pipeline, "simulate", fake)
         sc = suites.split_scenes("pelvis-quick", "train")[0]
         return suites.simulate_independent(sc, None, {"earlier": (base, valid)})
@@ -125,3 +129,25 @@ def test_when_every_draw_correlates_the_least_correlated_solvable_draw_is_shippe
     assert used.tags["draw"] == 1 and case.stats["independence"]["redraws"] == 1 and "warnings" not in case.stats
     with pytest.raises(NewtonError):
         run([None] * (suites.MAX_REDRAWS + 1))
+    # experiment 1 (c00-exp1 is a day-2 match) also needs the paper's prostate motion, 5 to 12 mm mean
+    lo, hi = suites.EXP1_PROSTATE_MM
+    assert (lo, hi) == (5.0, 12.0)
+    case, used = run([0.2, 0.1, 0.3, 0.2, 0.2], motions=[3.0, 12.5, 6.0, 8.0, 9.0])
+    ind = case.stats["independence"]
+    assert used.tags["draw"] == 2 and ind["draw_prostate_mean_mm"] == [3.0, 12.5, 6.0] and "warnings" not in case.stats
+    # no draw moves enough: the least correlated of them ships, with a warning naming the motions
+    case, used = run([0.2, 0.1, 0.3, 0.2, 0.25], motions=[3.0, 4.0, 2.0, 4.5, 1.0])
+    assert used.tags["draw"] == 1 and any("moves the prostate" in w for w in case.stats["warnings"])
+    # a draw in range wins over a less correlated one out of range, even above the threshold
+    case, used = run([0.95, 0.2, 0.93, 0.99, 0.97], motions=[6.0, 3.0, 7.0, 8.0, 6.5])
+    assert used.tags["draw"] == 2
+
+
+def test_only_experiment_1_has_a_motion_range():
+    exp1, exp2 = suites.split_scenes("pelvis-quick", "train")[:2]
+    assert exp1.load.kind == "match" and exp2.load.kind == "pressure"
+    assert suites.motion_in_range(exp1, {"prostate_mean_displacement_mm": 5.0})
+    assert not suites.motion_in_range(exp1, {"prostate_mean_displacement_mm": 4.99})
+    assert not suites.motion_in_range(exp1, {"prostate_mean_displacement_mm": 12.01})
+    assert not suites.motion_in_range(exp1, {})
+    assert suites.motion_in_range(exp2, {"prostate_mean_displacement_mm": 0.3})

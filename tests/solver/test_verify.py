@@ -172,3 +172,15 @@ def test_estimate_ratio_is_one_for_an_exact_geometric_contraction():
         # an estimator whose contraction is off by more than 2x fails the check
         bad, _ = estimate_ratios(est, {r: 2.5 * d[2][r]["mean"] for r in est}, F)
         assert all(not lo <= v <= hi for v in bad.values())
+
+
+def test_estimate_ratio_takes_each_regions_contraction():
+    from solver.levels import Contraction, level_estimates
+    from solver.verify_truth import estimate_ratios
+    Fs = {"domain": 0.2, "prostate": 0.6}
+    d = [{r: {"mean": 0.4 * F ** j} for r, F in Fs.items()} for j in range(3)]
+    C = Contraction("pressure", Fs, 0.6)
+    est = level_estimates(d[:2], [False] * 3, 2, contraction=C)["regions"]
+    ratio, raw = estimate_ratios(est, {r: d[2][r]["mean"] for r in est}, C)
+    assert ratio == pytest.approx({r: 1.0 for r in Fs}, rel=1e-12)
+    assert raw == pytest.approx({r: 1.0 - F for r, F in Fs.items()}, rel=1e-12)
