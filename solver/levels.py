@@ -41,7 +41,7 @@ SCORED_REGIONS = ("prostate", "bladder", "rectum")
 # 0.40 (surface data) and 0.49 to 1.7 (pressure) in F, so one F cannot hold them all.
 # A ratio >= 1 (differences that do not shrink: the bladder wall, one or two elements thick, locks in
 # bending under the pressure) has no geometric tail; it is capped at F_MAX, an error bar of 9x the
-# last difference, which is then a floor rather than an estimate (``capped`` in CALIBRATION).
+# last difference: a stated rule, not an estimate, and neither a bound (``capped`` in CALIBRATION).
 F_MAX = 0.9
 CONTRACTION = {  # F per region, capped at F_MAX (benchmarks/contraction_fit.py prints this table)
     "dirichlet": {"bladder": 0.395, "domain": 0.224, "fat": 0.16, "gluteus": 0.262, "iliopsoas": 0.201,
