@@ -196,11 +196,11 @@ def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, score
     return out
 
 
-def contraction_for(load) -> tuple[Contraction, str]:
-    """(contraction, load type) for a load: Dirichlet surface data (match, surface) or a pressure."""
+def contraction_for(load) -> Contraction:
+    """The contraction of a load's type (``load_type``): Dirichlet surface data (match, surface) or a pressure."""
     kind = "pressure" if getattr(load, "kind", None) == "pressure" else "dirichlet"
     table = CONTRACTION[kind]
-    return Contraction(kind, dict(table), max(table.values())), kind
+    return Contraction(kind, dict(table), max(table.values()))
 
 
 def as_contraction(contraction) -> Contraction:
@@ -295,7 +295,7 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
         return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
     local = [False] * len(levels)
     coarse = [h > 1.0 for h in levels]
-    F, load_type = contraction_for(load or scene.load)
+    F = contraction_for(load or scene.load)
     report["contraction"] = F.to_dict()
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []

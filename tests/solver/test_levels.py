@@ -41,12 +41,12 @@ def test_local_levels_speak_for_no_region():
 def test_the_contraction_follows_the_load_type_and_the_region():
     from solver.levels import CALIBRATION, CONTRACTION, F_MAX, contraction_for
     from solver.scene import MatchLoad, PressureLoad, SurfaceLoad
-    C, kind = contraction_for(PressureLoad())
-    assert kind == "pressure" and C.of("prostate") == CONTRACTION["pressure"]["prostate"]
-    assert contraction_for(SurfaceLoad())[1] == contraction_for(MatchLoad())[1] == "dirichlet"
+    C = contraction_for(PressureLoad())
+    assert C.load_type == "pressure" and C.of("prostate") == CONTRACTION["pressure"]["prostate"]
+    assert contraction_for(SurfaceLoad()).load_type == contraction_for(MatchLoad()).load_type == "dirichlet"
     for kind, table in CONTRACTION.items():
         assert all(0.0 < F <= F_MAX for F in table.values())
-        C, _ = contraction_for(PressureLoad() if kind == "pressure" else SurfaceLoad())
+        C = contraction_for(PressureLoad() if kind == "pressure" else SurfaceLoad())
         # a region the fit never saw gets the largest F of its load type: never a smaller error bar
         assert C.of("a-region-not-fitted") == max(table.values())
         # the regions recorded as capped are exactly those at F_MAX
