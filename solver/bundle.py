@@ -22,7 +22,9 @@ from .grid import Grid
 #    loads.released_nodes and model_criteria.strain_volume
 # 4: the scene's day-2 Filling gains its shape (bladder_lean_mm, bladder_aspect, rectum_lateral_mm, rectum_pocket_*;
 #    a reader of 3 refuses such scenes), stats.independence gains shipped_draw and draw_max_correlations
-FORMAT_VERSION = 4
+# 5: stats.discretization.contraction.F is a table per region (was one float); stats.independence gains
+#    draw_prostate_mean_mm (experiment 1's draws are kept only when the prostate moves 5 to 12 mm)
+FORMAT_VERSION = 5
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")
