@@ -1,7 +1,7 @@
 """Fit the discretization estimate's contraction F per region and load type, then check it on other anatomies.
 
-    python -m benchmarks.contraction_fit [--suite pelvis-quick] [--fit-keys calibration-A calibration-B]
-                                         [--jobs 2] [--out results/contraction_fit.json]
+    python -m benchmarks.contraction_fit [--suite pelvis-quick] [--fit-keys calibration-A calibration-B] [--cases exp1 exp2]
+                                         [--check N] [--jobs 2] [--out results/contraction_fit.json]
 
 The estimate of a shipped mesh level (solver/levels.py) is its last uniform-refinement difference
 times F/(1-F), F the ratio of successive differences d(k, k+1) / d(k-1, k) of the per-region mean
@@ -92,17 +92,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--suite", default="pelvis-quick")
     ap.add_argument("--fit-keys", nargs="+", default=["calibration-A", "calibration-B"])
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--cases", nargs="+", choices=sorted(TAGS), default=sorted(TAGS),
+                    help="the load types to fit (exp1: surface data, exp2: pressure)")
+    ap.add_argument("--check", type=int, default=None, metavar="N",
+                    help="check on the first N public anatomies only (default: all; physreg verify tests c00)")
     ap.add_argument("--out", default="results/contraction_fit.json")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
     jobs = []  # (role, tag, split, key, case id)
-    for tag in TAGS:
+    for tag in args.cases:
         for key in args.fit_keys:
             jobs += [("fit", tag, "test", key, s.case_id) for s in split_scenes(args.suite, "test", key)
                      if s.case_id.endswith("-" + tag)]
         jobs += [("check", tag, "train", None, s.case_id) for s in split_scenes(args.suite, "train")
-                 if s.case_id.endswith("-" + tag)]
+                 if s.case_id.endswith("-" + tag)][:args.check]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         futs = [(j, pool.submit(level_ratios, args.suite, j[2], j[3], j[4])) for j in jobs]
@@ -114,6 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     report = {"suite": args.suite, "levels_voxels": list(LEVELS_VOXELS), "fit_keys": args.fit_keys,
               "f_max": F_MAX, "range": list(RANGE), "wall_s": time.perf_counter() - t0, "load_types": {}}
     for tag, kind in TAGS.items():
+        if tag not in args.cases:
+            continue
         fit = [r for j, r in runs if j[0] == "fit" and j[1] == tag]
         check = [r for j, r in runs if j[0] == "check" and j[1] == tag]
         rep = fit_and_check(fit, check, F_MAX)

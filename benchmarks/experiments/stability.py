@@ -1,7 +1,7 @@
 """Stability where methods fail: error against load magnitude and against added image noise, per method.
 
     python -m benchmarks.experiments.stability [--suite pelvis-quick] [--scales 0.5 1 2 4 6 8 12 16]
-        [--noise 0 10 25 50 100 200] [--repeats 3] [--noise-model ct|white]
+        [--noise 0 10 25 50 100 200] [--repeats 3] [--noise-model ct|white] [--fem-only]
 
 Two load series. The *controlled* ladder, on which each method's limit is read, is one load pattern
 (the suite's ×4 draw of anatomy 0) at every scale of ``--scales`` × nominal, so that only the
@@ -9,6 +9,12 @@ magnitude changes from rung to rung; its cases (all but ×4, which is the suite'
 ``<out>/cases/<suite>-stability`` (never into the served data dir), and a scale above ×4 whose FEM
 build fails ends the ladder there (reported). The *suite* series is the suite's own rungs ×0.5, exp1,
 ×2 and ×4: each draws its own pattern (issue 7), so it shows the spread across patterns, not a limit.
+The FEM side of the controlled ladder is recorded per rung (``ladder_physics``: model, prostate mean
+|u|, min det F, the prostate's truth uncertainty) with where the model stops being honest: the first
+scale whose build fails (Newton does not reach the load, or the data fold elements), or that
+compresses an element with no prescribed node below det F = ``HONEST_DET_F`` (tissue crushed
+five-fold: there the constitutive law, not the tissue, decides the answer; elements on the
+prescribed walls are set by the data). ``--fem-only`` builds and records that ladder, no method.
 
 The noise ladder adds noise of each σ (HU) to the deformed image of exp1, ``--repeats`` independent
 realisations per σ, with the case's own CT noise model by default (ramp-filtered noise power
@@ -32,6 +38,7 @@ METHODS = ("demons", "diffeomorphic-demons", "level-set", "viscous-fluid", "flui
 SCALES = (0.5, 1.0, 2.0, 4.0, 6.0, 8.0, 12.0, 16.0)  # up to where the FEM stops: a failed build ends the ladder
 SUITE_RUNGS = ((0.5, "ladder-x0.5"), (1.0, "exp1"), (2.0, "ladder-x2"), (4.0, "ladder-x4"))
 PATTERN_TAG = "ladder-x4"  # the drawn load pattern the controlled ladder scales
+HONEST_DET_F = 0.2  # below it an element is compressed five-fold: the constitutive law decides the answer
 
 
 def suite_rungs(suite: str, data_dir: str) -> list[tuple[float, Path]]:
@@ -70,6 +77,57 @@ def controlled_ladder(suite: str, data_dir: str, out: Path, scales) -> tuple[lis
             if s > 4.0:
                 break
     return rungs, invalid
+
+
+def crushed_elements(nodes, tets, u, prescribed) -> dict:
+    """Elements compressed below ``HONEST_DET_F`` (det F per P1 tet): all of them, and those with no
+    prescribed node (``free``: tissue the law, not the data, crushed)."""
+    import numpy as np
+
+    from solver.meshcheck import min_jacobian
+    J = min_jacobian(nodes, tets, u)
+    on = np.zeros(len(nodes), bool)
+    on[np.asarray(prescribed, dtype=np.int64)] = True
+    low = J < HONEST_DET_F
+    return {"elements": int(len(tets)), "crushed": int(low.sum()),
+            "crushed_free": int((low & ~on[np.asarray(tets)].any(axis=1)).sum()), "min_det_F": float(J.min())}
+
+
+def ladder_physics(rungs: list[tuple[float, Path]], invalid: list[tuple[float, str]]) -> dict:
+    """:func:`ladder_summary` of the controlled ladder's bundles (their stats and shipped meshes)."""
+    from solver.bundle import BundleReader
+    got = []
+    for s, path in rungs:
+        with BundleReader(path) as b:
+            a = b.array
+            got.append((s, path.stem, b.stats,
+                        crushed_elements(a("mesh/nodes"), a("mesh/tets"), a("mesh/displacement"), a("mesh/constrained"))))
+    return ladder_summary(got, invalid)
+
+
+def ladder_summary(rungs: list[tuple[float, str, dict, dict]], invalid: list[tuple[float, str]]) -> dict:
+    """Per rung (scale, case id, bundle stats, :func:`crushed_elements`): model, prostate mean |u|, min det F,
+    crushed elements and the prostate's truth uncertainty. The model is honest at a rung that was built
+    (``invalid``: the scales whose build failed, with the reason) and crushed no free element; the
+    ladder ends at the first rung that is not (``ends_at``), and ``honest_up_to`` is the rung below it."""
+    rows = sorted(({"scale": s, "case": cid, "model": st.get("model"),
+                    "prostate_mean_u_mm": st.get("prostate_mean_displacement_mm"),
+                    "prostate_max_u_mm": st.get("prostate_max_displacement_mm"),
+                    "min_det_F": st.get("min_det_jacobian"), **{k: v for k, v in cr.items() if k != "min_det_F"},
+                    "prostate_truth_uncertainty_mm": (st.get("truth_uncertainty_mm") or {}).get("prostate")}
+                   for s, cid, st, cr in rungs), key=lambda r: r["scale"])
+    ends = [(r["scale"], f"{r['crushed_free']} element(s) away from the prescribed surfaces compressed "
+                         f"below det F = {HONEST_DET_F:g} ({r['crushed']} in all)")
+            for r in rows if r["crushed_free"] > 0] + list(invalid)
+    end = min(ends) if ends else None
+    honest = [r for r in rows if end is None or r["scale"] < end[0]]
+    motion = [r["prostate_mean_u_mm"] for r in rows if r["prostate_mean_u_mm"] is not None]
+    return {"rungs": rows, "det_F_limit": HONEST_DET_F,
+            "build_fails_at": ({"scale": min(invalid)[0], "reason": min(invalid)[1]} if invalid else None),
+            "ends_at": {"scale": end[0], "reason": end[1]} if end else None,
+            "honest_up_to": ({"scale": honest[-1]["scale"], "prostate_mean_u_mm": honest[-1]["prostate_mean_u_mm"]}
+                             if honest else None),
+            "prostate_mean_u_range_mm": [min(motion), max(motion)] if motion else None}
 
 
 def limits(rows: list[dict]) -> dict:
@@ -201,6 +259,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=600.0)
     ap.add_argument("--out", default="results")
     ap.add_argument("--replot", default=None, help="only recompute limits, chart and table from this stability.json")
+    ap.add_argument("--fem-only", action="store_true",
+                    help="build the one-pattern ladder and record its physics (ladder_physics.json); run no method")
     args = ap.parse_args(argv)
     if args.repeats < 1:
         ap.error("--repeats must be at least 1")
@@ -210,6 +270,15 @@ def main(argv=None) -> int:
         finish(json.loads(Path(args.replot).read_text()), out)
         return 0
     rungs, invalid = controlled_ladder(args.suite, args.data_dir, out, args.scales)
+    physics = {"suite": args.suite, "pattern": f"{case_id(args.suite, 0, PATTERN_TAG)} scaled",
+               **ladder_physics(rungs, invalid)}
+    write_json(out / "ladder_physics.json", physics)
+    for r in physics["rungs"]:
+        print(f"x{r['scale']:g}: {r['model']}, prostate mean |u| {r['prostate_mean_u_mm']} mm, "
+              f"min det F {r['min_det_F']}, crushed {r['crushed']} ({r['crushed_free']} free)", flush=True)
+    print(f"ends at: {physics['ends_at']}; honest up to: {physics['honest_up_to']}", flush=True)
+    if args.fem_only:
+        return 0
     suite = suite_rungs(args.suite, args.data_dir)
     exp1 = dict(suite)[1.0]
     results = {"load": {}, "suite_load": {}, "noise": {}}
@@ -229,7 +298,7 @@ def main(argv=None) -> int:
     report = {"suite": args.suite, "failure_definition": {
         "prostate_rel": FAIL_REL, "fold_fraction": FAIL_FOLD, "non_finite": True, "raised_or_timeout": True},
         "pattern": f"{case_id(args.suite, 0, PATTERN_TAG)} scaled", "noise_model": args.noise_model,
-        "repeats": args.repeats, "fem_invalid": invalid, "results": results,
+        "repeats": args.repeats, "fem_invalid": invalid, "ladder_physics": physics, "results": results,
         "ladder": [s for s, _ in rungs], "suite_ladder": [s for s, _ in suite]}
     finish(report, out)
     return 0

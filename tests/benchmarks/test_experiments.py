@@ -105,3 +105,32 @@ def test_a_noise_level_fails_when_most_of_its_realisations_fail():
     assert one["rel_range"] == [0.3, 0.6] and one["eps_abs"] == pytest.approx(2.0)
     two = pooled(rows[1:2] * 2 + rows[:1], 50.0)
     assert two["failure"].startswith("2 of 3 realisations failed: prostate eps_abs")
+
+
+def test_the_controlled_ladder_ends_at_its_first_failed_build_or_crushed_free_element():
+    import numpy as np
+
+    from benchmarks.experiments.stability import HONEST_DET_F, crushed_elements, ladder_summary
+    # two tets sharing a face; node 4 moved 0.9 of the way to that face: tet 1 (nodes 1-4) keeps 0.1 of its volume
+    nodes = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
+    tets = np.array([[0, 1, 2, 3], [1, 2, 3, 4]])
+    u = np.zeros_like(nodes)
+    u[4] = -0.9 * (nodes[4] - nodes[1:4].mean(axis=0))
+    got = crushed_elements(nodes, tets, u, prescribed=[0])
+    assert got["min_det_F"] == pytest.approx(0.1) and got["crushed"] == 1 and got["crushed_free"] == 1
+    assert crushed_elements(nodes, tets, u, prescribed=[4])["crushed_free"] == 0   # the data set it
+
+    def rung(s, u, free):
+        return (s, f"x{s:g}", {"model": "neo-hookean", "prostate_mean_displacement_mm": u, "min_det_jacobian": 0.1,
+                               "truth_uncertainty_mm": {"prostate": 0.1 * u}},
+                {"elements": 100, "crushed": free + 3, "crushed_free": free})
+    rungs = [rung(2.0, 3.0, 0), rung(0.5, 0.7, 0), rung(8.0, 15.0, 0), rung(12.0, 21.0, 5)]
+    got = ladder_summary(rungs, [(16.0, "NewtonError: reached load 0.75 of 1")])
+    assert [r["scale"] for r in got["rungs"]] == [0.5, 2.0, 8.0, 12.0]
+    assert got["prostate_mean_u_range_mm"] == [0.7, 21.0]
+    assert got["build_fails_at"] == {"scale": 16.0, "reason": "NewtonError: reached load 0.75 of 1"}
+    assert got["ends_at"]["scale"] == 12.0 and "5 element(s)" in got["ends_at"]["reason"]
+    assert got["honest_up_to"] == {"scale": 8.0, "prostate_mean_u_mm": 15.0} and got["det_F_limit"] == HONEST_DET_F
+    # a build failing below the crushed rung ends the ladder there
+    early = ladder_summary(rungs, [(4.0, "FoldedFieldError")])
+    assert early["ends_at"] == {"scale": 4.0, "reason": "FoldedFieldError"} and early["honest_up_to"]["scale"] == 2.0
