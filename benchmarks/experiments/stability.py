@@ -1,6 +1,6 @@
 """Stability where methods fail: error against load magnitude and against added image noise, per method.
 
-    python -m benchmarks.experiments.stability [--suite pelvis-quick] [--scales 0.5 1 2 4 6 8 12 16]
+    python -m benchmarks.experiments.stability [--suite pelvis-quick] [--scales 0.25 0.5 1 2 4 6 8 9 10 12 16]
         [--noise 0 10 25 50 100 200] [--repeats 3] [--noise-model ct|white] [--fem-only]
 
 Two load series. The *controlled* ladder, on which each method's limit is read, is one load pattern
@@ -35,7 +35,7 @@ from pathlib import Path
 from .common import FAIL_FOLD, FAIL_REL, NOISE_MODELS, case_id, ensure_cases, failure, trial, write_json
 
 METHODS = ("demons", "diffeomorphic-demons", "level-set", "viscous-fluid", "fluid-like-demons")
-SCALES = (0.5, 1.0, 2.0, 4.0, 6.0, 8.0, 12.0, 16.0)  # up to where the FEM stops: a failed build ends the ladder
+SCALES = (0.25, 0.5, 1.0, 2.0, 4.0, 6.0, 8.0, 9.0, 10.0, 12.0, 16.0)  # up to where the FEM stops: a failed build ends it
 SUITE_RUNGS = ((0.5, "ladder-x0.5"), (1.0, "exp1"), (2.0, "ladder-x2"), (4.0, "ladder-x4"))
 PATTERN_TAG = "ladder-x4"  # the drawn load pattern the controlled ladder scales
 HONEST_DET_F = 0.2  # below it an element is compressed five-fold: the constitutive law decides the answer
