@@ -24,7 +24,9 @@ from .grid import Grid
 #    a reader of 3 refuses such scenes), stats.independence gains shipped_draw and draw_max_correlations
 # 5: stats.discretization.contraction.F is a table per region (was one float); stats.independence gains
 #    draw_prostate_mean_mm (experiment 1's draws are kept only when the prostate moves 5 to 12 mm)
-FORMAT_VERSION = 5
+# 6: stats.discretization.contraction gains voxel_mm (the table is the one fitted at the voxel size nearest
+#    the case's: pelvis-v1 has its own) and its calibration is that table's record alone
+FORMAT_VERSION = 6
 
 PUBLIC_DATASETS = ("reference/image", "reference/labels", "deformed/image")
 TRUTH_DATASETS = ("deformed/labels", "truth/forward", "truth/inverse", "truth/valid")

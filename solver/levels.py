@@ -12,14 +12,15 @@ first-order error with the discretization's, so d(1, 0.5) / d(2, 1) ranged 0.14 
 pelvis-quick c00 exp1 (and 0.58 to 2.98 on exp2, with bones still changing geometry below a voxel),
 and the old estimate's ratio to a one-level-finer solve's difference was 0.14 to 2.98 by region. Instead the finest
 level's error is the sum of the differences still to come, each F times the one before (F/(1-F) x
-the last one), with a contraction F per load type and region fitted on 6 anatomies no suite serves
-and checked on the public ones (``CONTRACTION``, ``CALIBRATION``); a coarser level's error is its difference to the finest plus that. The coarsest
+the last one), with a contraction F per load type and region, fitted at each suite's voxel size on 6
+anatomies no suite serves and checked on public ones (``CONTRACTION``, ``CALIBRATION``); a coarser level's error is its difference to the finest plus that. The coarsest
 level whose worst region estimate is within ``scene.discretization_tol_mm`` and whose mesh materials
 agree with the voxel labels (organ Dice >= ``mesh.min_organ_dice``) is shipped; if none does, the
 finest is shipped and the report's ``warning`` says so.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -39,46 +40,77 @@ SCORED_REGIONS = ("prostate", "bladder", "rectum")
 # fitted before; it put pelvis-quick c00-exp1's prostate at 0.37 of its next difference (its own ratio
 # 0.078 against F = 0.21) and c00-exp2's rectus abdominis at 2.5. Regions of a load type range 0.14 to
 # 0.40 (surface data) and 0.49 to 1.7 (pressure) in F, so one F cannot hold them all.
+# F also depends on the mesh sizes, which are set in voxels: a table holds for the voxel size it was fitted
+# at, and a case takes the one fitted nearest its own (``calibrated_voxel_mm``). pelvis-v1 (2 mm) first used
+# pelvis-quick's (4 mm): its full verify put fat, pelvic floor, obturator internus and ischiorectal fat at
+# 0.35 to 0.47 of their next exp2 difference, whose own ratios at 4/2/1 mm are about half those at 8/4/2 mm.
 # A ratio >= 1 (differences that do not shrink: the bladder wall, one or two elements thick, locks in
 # bending under the pressure) has no geometric tail; it is capped at F_MAX, an error bar of 9x the
 # last difference: a stated rule, not an estimate, and neither a bound (``capped`` in CALIBRATION).
 F_MAX = 0.9
-CONTRACTION = {  # F per region, capped at F_MAX (benchmarks/contraction_fit.py prints this table)
-    "dirichlet": {"bladder": 0.395, "domain": 0.224, "fat": 0.16, "gluteus": 0.262, "iliopsoas": 0.201,
-                  "ischiorectal_fat": 0.166, "levator_ani": 0.194, "mesorectal_fat": 0.256,
-                  "obturator_internus": 0.201, "pelvic_fat": 0.231, "pelvic_floor": 0.163,
-                  "periprostatic_fat": 0.223, "prostate": 0.144, "rectoprostatic_fascia": 0.318,
-                  "rectum": 0.279, "rectus_abdominis": 0.205, "soft_tissue": 0.205},
-    "pressure": {"bladder": 0.9, "domain": 0.856, "fat": 0.614, "gluteus": 0.517, "iliopsoas": 0.9,
-                 "ischiorectal_fat": 0.648, "levator_ani": 0.594, "mesorectal_fat": 0.85,
-                 "obturator_internus": 0.494, "pelvic_fat": 0.9, "pelvic_floor": 0.833,
-                 "periprostatic_fat": 0.9, "prostate": 0.9, "rectoprostatic_fascia": 0.9, "rectum": 0.9,
-                 "rectus_abdominis": 0.9, "soft_tissue": 0.8},
+CONTRACTION = {  # voxel size (mm) of the suite fitted on -> load type -> F per region, capped at F_MAX
+    4.0: {  # pelvis-quick (benchmarks/contraction_fit.py prints these tables)
+        "dirichlet": {"bladder": 0.395, "domain": 0.224, "fat": 0.16, "gluteus": 0.262, "iliopsoas": 0.201,
+                      "ischiorectal_fat": 0.166, "levator_ani": 0.194, "mesorectal_fat": 0.256,
+                      "obturator_internus": 0.201, "pelvic_fat": 0.231, "pelvic_floor": 0.163,
+                      "periprostatic_fat": 0.223, "prostate": 0.144, "rectoprostatic_fascia": 0.318,
+                      "rectum": 0.279, "rectus_abdominis": 0.205, "soft_tissue": 0.205},
+        "pressure": {"bladder": 0.9, "domain": 0.856, "fat": 0.614, "gluteus": 0.517, "iliopsoas": 0.9,
+                     "ischiorectal_fat": 0.648, "levator_ani": 0.594, "mesorectal_fat": 0.85,
+                     "obturator_internus": 0.494, "pelvic_fat": 0.9, "pelvic_floor": 0.833,
+                     "periprostatic_fat": 0.9, "prostate": 0.9, "rectoprostatic_fascia": 0.9, "rectum": 0.9,
+                     "rectus_abdominis": 0.9, "soft_tissue": 0.8},
+    },
+    2.0: {  # pelvis-v1
+        "dirichlet": {"bladder": 0.424, "domain": 0.268, "fat": 0.15, "gluteus": 0.219, "iliopsoas": 0.225,
+                      "ischiorectal_fat": 0.176, "levator_ani": 0.212, "mesorectal_fat": 0.346,
+                      "obturator_internus": 0.109, "pelvic_fat": 0.292, "pelvic_floor": 0.19,
+                      "periprostatic_fat": 0.409, "prostate": 0.213, "rectoprostatic_fascia": 0.257, "rectum": 0.344,
+                      "rectus_abdominis": 0.381, "soft_tissue": 0.24},
+        "pressure": {"bladder": 0.9, "domain": 0.681, "fat": 0.361, "gluteus": 0.269, "iliopsoas": 0.731,
+                     "ischiorectal_fat": 0.373, "levator_ani": 0.412, "mesorectal_fat": 0.796,
+                     "obturator_internus": 0.268, "pelvic_fat": 0.859, "pelvic_floor": 0.521,
+                     "periprostatic_fat": 0.738, "prostate": 0.839, "rectoprostatic_fascia": 0.9, "rectum": 0.846,
+                     "rectus_abdominis": 0.9, "soft_tissue": 0.593},
+    },
 }
-CALIBRATION = {
-    "command": "python -m benchmarks.contraction_fit --suite pelvis-quick",
-    "levels_voxels": [2.0, 1.0, 0.5],
-    "fitted_on": "pelvis-quick-test-c00..c02 exp1 / exp2 keyed by 'calibration-A' and 'calibration-B' (6 anatomies)",
-    "statistic": "geometric mean over the fit cases of d(1, 0.5) / d(2, 1), per region, capped at F_MAX",
-    "checked_on": "pelvis-quick-c00..c02 exp1 / exp2 (public, held out)",
-    # the held-out (case, region) pairs whose own ratio lies within [F/2, 2F] (what verify tests on c00)
-    "check_in_range": {"dirichlet": "49 of 51 (c02: pelvic_floor 2.07, rectoprostatic_fascia 0.40)",
-                       "pressure": "51 of 51"},
-    # regions whose fitted ratio reached F_MAX (geometric mean >= 0.9; the fit range beside it)
-    "capped": {"pressure": {"bladder": [0.74, 1.10], "iliopsoas": [0.57, 1.61], "pelvic_fat": [0.73, 1.23],
-                            "periprostatic_fat": [0.51, 2.10], "prostate": [0.65, 3.21],
-                            "rectoprostatic_fascia": [0.83, 3.02], "rectum": [0.52, 1.49],
-                            "rectus_abdominis": [0.68, 2.12]}},
+CALIBRATION = {  # voxel size (mm) -> how its table was fitted and checked
+    4.0: {
+        "command": "python -m benchmarks.contraction_fit --suite pelvis-quick",
+        "levels_voxels": [2.0, 1.0, 0.5],
+        "fitted_on": "pelvis-quick-test-c00..c02 exp1 / exp2 keyed by 'calibration-A' and 'calibration-B' (6 anatomies)",
+        "statistic": "geometric mean over the fit cases of d(1, 0.5) / d(2, 1), per region, capped at F_MAX",
+        "checked_on": "pelvis-quick-c00..c02 exp1 / exp2 (public, held out)",
+        # the held-out (case, region) pairs whose own ratio lies within [F/2, 2F] (what verify tests on c00)
+        "check_in_range": {"dirichlet": "49 of 51 (c02: pelvic_floor 2.07, rectoprostatic_fascia 0.40)",
+                           "pressure": "51 of 51"},
+        # regions whose fitted ratio reached F_MAX (geometric mean >= 0.9; the fit range beside it)
+        "capped": {"pressure": {"bladder": [0.74, 1.10], "iliopsoas": [0.57, 1.61], "pelvic_fat": [0.73, 1.23],
+                                "periprostatic_fat": [0.51, 2.10], "prostate": [0.65, 3.21],
+                                "rectoprostatic_fascia": [0.83, 3.02], "rectum": [0.52, 1.49],
+                                "rectus_abdominis": [0.68, 2.12]}},
+    },
+    2.0: {
+        "command": "python -m benchmarks.contraction_fit --suite pelvis-v1 --check 1",
+        "levels_voxels": [2.0, 1.0, 0.5],
+        "fitted_on": "pelvis-v1-test-c00..c02 exp1 / exp2 keyed by 'calibration-A' and 'calibration-B' (6 anatomies)",
+        "statistic": "geometric mean over the fit cases of d(1, 0.5) / d(2, 1), per region, capped at F_MAX",
+        "checked_on": "pelvis-v1-c00 exp1 / exp2 (public, held out; the case physics verify tests)",
+        "check_in_range": {"dirichlet": "17 of 17 (0.65 to 1.07)", "pressure": "17 of 17 (0.59 to 1.25)"},
+        "capped": {"pressure": {"bladder": [0.70, 1.23], "rectoprostatic_fascia": [0.59, 1.67],
+                                "rectus_abdominis": [0.50, 1.38]}},
+    },
 }
 
 
 @dataclass(frozen=True)
 class Contraction:
-    """The contraction F of one load type: per region, and ``default`` for a region not fitted (the
-    largest fitted F: never a smaller error bar)."""
+    """The contraction F of one load type at one calibrated voxel size: per region, and ``default`` for a
+    region not fitted (the largest fitted F: never a smaller error bar)."""
     load_type: str
     per_region: dict
     default: float
+    voxel_mm: float | None = None  # the calibrated voxel size the table was fitted at (None: not a table)
 
     def of(self, region: str) -> float:
         """F of ``region`` (``default`` if it was not fitted)."""
@@ -90,9 +122,10 @@ class Contraction:
         return cls("uniform", {}, float(F))
 
     def to_dict(self) -> dict:
-        """JSON-ready: the table, its default, the cap and the calibration record."""
+        """JSON-ready: the table, its default, the cap, the voxel size it was fitted at and its calibration record."""
         return {"load_type": self.load_type, "F": dict(self.per_region), "default_F": self.default,
-                "F_max": F_MAX, "calibration": CALIBRATION}
+                "F_max": F_MAX, "voxel_mm": self.voxel_mm,
+                "calibration": CALIBRATION.get(self.voxel_mm) if self.voxel_mm is not None else None}
 
 
 @dataclass
@@ -196,11 +229,25 @@ def field_difference(a: SampledField, b: SampledField, labels: np.ndarray, score
     return out
 
 
-def contraction_for(load) -> Contraction:
-    """The contraction of a load's type (``load_type``): Dirichlet surface data (match, surface) or a pressure."""
+def calibrated_voxel_mm(voxel_mm: float) -> float:
+    """The voxel size with a fitted table nearest ``voxel_mm`` (by ratio): F depends on the mesh sizes, which
+    are set in voxels, so a table holds for the voxel size it was fitted at."""
+    return min(CONTRACTION, key=lambda v: (abs(math.log(v / float(voxel_mm))), -v))
+
+
+def scene_voxel_mm(scene) -> float:
+    """A scene's voxel size (mm): the geometric mean of its grid spacing."""
+    sp = [float(x) for x in scene.grid.spacing]
+    return math.prod(sp) ** (1.0 / len(sp))
+
+
+def contraction_for(load, voxel_mm: float) -> Contraction:
+    """The contraction of a load's type (``load_type``: Dirichlet surface data, match or surface, or a
+    pressure), from the table fitted at the voxel size nearest ``voxel_mm``."""
     kind = "pressure" if getattr(load, "kind", None) == "pressure" else "dirichlet"
-    table = CONTRACTION[kind]
-    return Contraction(kind, dict(table), max(table.values()))
+    v = calibrated_voxel_mm(voxel_mm)
+    table = CONTRACTION[v][kind]
+    return Contraction(kind, dict(table), max(table.values()), v)
 
 
 def as_contraction(contraction) -> Contraction:
@@ -295,7 +342,7 @@ def solve_with_level_selection(scene, anat: AnatomyVolume, target_labels=None, l
         return LevelSelection(sol, report, levels[0], sample_solution(sol, anat.grid))
     local = [False] * len(levels)
     coarse = [h > 1.0 for h in levels]
-    F = contraction_for(load or scene.load)
+    F = contraction_for(load or scene.load, scene_voxel_mm(scene))
     report["contraction"] = F.to_dict()
     floor = scene.mesh.min_organ_dice
     sols, fields, dices, diffs = [], [], [], []

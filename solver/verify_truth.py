@@ -46,7 +46,7 @@ def estimate_ratios(estimate: dict, actual: dict, contraction) -> tuple[dict, di
 def estimate_against_finer(scene, anat) -> dict:
     """Shipped level's region estimates, the actual difference to the next finer uniform level, and their ratio."""
     from solver.levels import (contraction_for, elastic_mask, field_difference, level_estimates, sample_solution,
-                               solve_level, solve_with_level_selection)
+                               scene_voxel_mm, solve_level, solve_with_level_selection)
     from solver.loads import day2_targets
 
     t0 = time.perf_counter()
@@ -60,7 +60,7 @@ def estimate_against_finer(scene, anat) -> dict:
     finer_sol = solve_level(uniform, anat, h / 2.0, targets)
     finer = sample_solution(finer_sol, anat.grid)
     diff = field_difference(shipped, finer, anat.labels, elastic_mask(anat.labels, scene.materials), anat.labels_table)
-    F = contraction_for(scene.load)
+    F = contraction_for(scene.load, scene_voxel_mm(scene))
     ratio, raw = estimate_ratios(est, {r: diff[r]["mean"] for r in diff if isinstance(diff[r], dict)}, F)
     # the error of the shipped level as the finer solve sees it: d_k / (1 - F)
     k = [e["fine_voxels"] for e in rep["levels"]].index(h)
@@ -70,7 +70,7 @@ def estimate_against_finer(scene, anat) -> dict:
     return {"case_id": scene.case_id, "shipped_fine_voxels": h, "finer_fine_voxels": h / 2.0,
             "shipped_dof": 3 * sel.solution.mesh.n_nodes, "finer_dof": 3 * finer_sol.mesh.n_nodes,
             "estimate_mm": est, "kind": rep.get("kind"),
-            "contraction": {"load_type": F.load_type, "F": {r: F.of(r) for r in est}},
+            "contraction": {"load_type": F.load_type, "voxel_mm": F.voxel_mm, "F": {r: F.of(r) for r in est}},
             "actual_difference_mm": {r: diff[r]["mean"] for r in est if r in diff},
             "predicted_difference_mm": {r: (1.0 - F.of(r)) * est[r] for r in ratio},
             "ratio": ratio, "ratio_range": list(RATIO_RANGE), "ratio_kind": "actual difference / predicted (1 - F) x estimate",

@@ -38,21 +38,35 @@ def test_local_levels_speak_for_no_region():
     assert carried["regions"] == est["regions"] and "carried" in carried["kind"]["prostate"]
 
 
-def test_the_contraction_follows_the_load_type_and_the_region():
-    from solver.levels import CALIBRATION, CONTRACTION, F_MAX, contraction_for
+def test_the_contraction_follows_the_load_type_the_region_and_the_voxel_size():
+    from solver.levels import CALIBRATION, CONTRACTION, F_MAX, calibrated_voxel_mm, contraction_for
     from solver.scene import MatchLoad, PressureLoad, SurfaceLoad
-    C = contraction_for(PressureLoad())
-    assert C.load_type == "pressure" and C.of("prostate") == CONTRACTION["pressure"]["prostate"]
-    assert contraction_for(SurfaceLoad()).load_type == contraction_for(MatchLoad()).load_type == "dirichlet"
-    for kind, table in CONTRACTION.items():
-        assert all(0.0 < F <= F_MAX for F in table.values())
-        C = contraction_for(PressureLoad() if kind == "pressure" else SurfaceLoad())
-        # a region the fit never saw gets the largest F of its load type: never a smaller error bar
-        assert C.of("a-region-not-fitted") == max(table.values())
-        # the regions recorded as capped are exactly those at F_MAX
-        assert set(CALIBRATION["capped"].get(kind, {})) == {r for r, F in table.items() if F >= F_MAX}
-    # the surface data's regions contract faster than the pressure's, region by region
-    assert all(CONTRACTION["dirichlet"][r] < CONTRACTION["pressure"][r] for r in CONTRACTION["dirichlet"])
+    assert set(CONTRACTION) == set(CALIBRATION) == {2.0, 4.0}
+    for v, tables in CONTRACTION.items():
+        C = contraction_for(PressureLoad(), v)
+        assert C.load_type == "pressure" and C.voxel_mm == v and C.of("prostate") == tables["pressure"]["prostate"]
+        assert contraction_for(SurfaceLoad(), v).load_type == contraction_for(MatchLoad(), v).load_type == "dirichlet"
+        assert C.to_dict()["voxel_mm"] == v and C.to_dict()["calibration"] == CALIBRATION[v]
+        for kind, table in tables.items():
+            assert all(0.0 < F <= F_MAX for F in table.values())
+            C = contraction_for(PressureLoad() if kind == "pressure" else SurfaceLoad(), v)
+            # a region the fit never saw gets the largest F of its load type: never a smaller error bar
+            assert C.of("a-region-not-fitted") == max(table.values())
+            # the regions recorded as capped are exactly those at F_MAX
+            assert set(CALIBRATION[v]["capped"].get(kind, {})) == {r for r, F in table.items() if F >= F_MAX}
+        # the surface data's regions contract faster than the pressure's, region by region
+        assert all(tables["dirichlet"][r] < tables["pressure"][r] for r in tables["dirichlet"])
+    # a voxel size takes the table fitted nearest it, by ratio
+    assert [calibrated_voxel_mm(h) for h in (1.0, 2.0, 2.7, 3.0, 4.0, 8.0)] == [2.0, 2.0, 2.0, 4.0, 4.0, 4.0]
+
+
+def test_each_suite_takes_the_table_of_its_voxel_size():
+    from solver.levels import contraction_for, scene_voxel_mm
+    from solver.suites import split_scenes
+    for suite, v in (("pelvis-quick", 4.0), ("pelvis-v1", 2.0)):
+        scene = split_scenes(suite, "train")[1]
+        assert scene_voxel_mm(scene) == pytest.approx(v)
+        assert contraction_for(scene.load, scene_voxel_mm(scene)).voxel_mm == v
 
 
 def test_the_table_covers_every_scored_tissue_of_the_pelvis():
@@ -63,8 +77,9 @@ def test_the_table_covers_every_scored_tissue_of_the_pelvis():
     elastic = {L.PELVIS_LABELS[lid] for lid, m in scene.materials.items() if m.role == "elastic"
                and lid in L.PELVIS_LABELS}
     assert {"prostate", "bladder", "rectum", "levator_ani", "mesorectal_fat"} <= elastic
-    for table in CONTRACTION.values():
-        assert elastic | {"domain"} <= set(table)
+    for tables in CONTRACTION.values():
+        for table in tables.values():
+            assert elastic | {"domain"} <= set(table)
 
 
 def test_each_region_uses_its_own_contraction():
