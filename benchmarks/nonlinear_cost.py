@@ -92,13 +92,15 @@ def solve_stage(scene, anat, h: float, repeats: int) -> dict:
     from solver.hyperelastic import NeoHookean
     from solver.newton import NewtonSettings, solve_neo_hookean
     from solver.levels import lame_per_element, solve_level
+    from solver.loads import day2_targets
     from solver.modelswitch import pressure_load_of
     from solver.truth import truth_fields
 
+    targets = day2_targets(scene)  # experiment 1's day-2 label map (None for other loads)
     lin_runs, nh_runs = [], []
     for _ in range(repeats):
         with _Clock() as c1:
-            sol = solve_level(scene, anat, h)
+            sol = solve_level(scene, anat, h, targets)
             truth_fields(sol.mesh.nodes, sol.mesh.tets, sol.u, anat.grid)
         with _Clock() as c2:
             lam, mu = lame_per_element(sol.mesh, scene.materials)
