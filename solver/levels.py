@@ -125,7 +125,7 @@ class Contraction:
         """JSON-ready: the table, its default, the cap, the voxel size it was fitted at and its calibration record."""
         return {"load_type": self.load_type, "F": dict(self.per_region), "default_F": self.default,
                 "F_max": F_MAX, "voxel_mm": self.voxel_mm,
-                "calibration": CALIBRATION.get(self.voxel_mm) if self.voxel_mm is not None else None}
+                "calibration": CALIBRATION.get(self.voxel_mm)}
 
 
 @dataclass

@@ -297,7 +297,7 @@ def main(argv=None) -> int:
                   flush=True)
     report = {"suite": args.suite, "failure_definition": {
         "prostate_rel": FAIL_REL, "fold_fraction": FAIL_FOLD, "non_finite": True, "raised_or_timeout": True},
-        "pattern": f"{case_id(args.suite, 0, PATTERN_TAG)} scaled", "noise_model": args.noise_model,
+        "pattern": physics["pattern"], "noise_model": args.noise_model,
         "repeats": args.repeats, "fem_invalid": invalid, "ladder_physics": physics, "results": results,
         "ladder": [s for s, _ in rungs], "suite_ladder": [s for s, _ in suite]}
     finish(report, out)
