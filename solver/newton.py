@@ -86,7 +86,7 @@ class _Problem:
         # a uniform follower pressure on a closed cavity is conservative (potential -p V, solver.hyperelastic.
         # cavity_volume), and so is the dead load: the line search then has the total energy as its merit
         self.conservative = faces is None or closed_surface(faces)
-        self._gather, self._nnz = None, -1
+        self._gather, self._nnz, self._keys = None, -1, None
 
     def energy(self, u, t, st) -> float:
         """Total potential energy at load t: stored energy - t p V(u) - t f_dead . u (mJ); inf when folded."""
@@ -111,15 +111,33 @@ class _Problem:
     def condensed_tangent(self, st, Kp):
         """Tangent restricted to the free dofs; the gather indices into K.data are found once."""
         K = self.model.tangent(st)
-        if Kp is not None:
-            return (K + Kp)[self.free][:, self.free].tocsr()
         if self._gather is None or K.nnz != self._nnz:
             marker = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=np.float64), K.indices, K.indptr), shape=K.shape)
             sub = marker[self.free][:, self.free].tocsr()
             self._gather, self._nnz = (sub.data.astype(np.int64) - 1, sub.indices, sub.indptr), K.nnz
+            self._keys = None  # K's entries as row * n + column, found when a load stiffness first comes
+        data = K.data
+        if Kp is not None:
+            # the load stiffness couples nodes of one face, which share a tet: its entries fall in K's
+            # pattern, so they are added into K's data and the condensed matrix is gathered as without it
+            # (fancy-indexing K + Kp each Newton iteration took 12 of 188 s on pelvis-v1 c00-exp2)
+            Kp = Kp.tocsr()
+            kp_rows = np.repeat(np.arange(Kp.shape[0], dtype=np.int64), np.diff(Kp.indptr))
+            kp_keys = kp_rows * K.shape[1] + Kp.indices
+            if self._keys is None:
+                rows = np.repeat(np.arange(K.shape[0], dtype=np.int64), np.diff(K.indptr))
+                keys = rows * K.shape[1] + K.indices
+                self._keys = (keys, None if K.has_sorted_indices else np.argsort(keys, kind="stable"))
+            keys, order = self._keys
+            at = np.minimum(np.searchsorted(keys, kp_keys, sorter=order), len(keys) - 1)
+            pos = at if order is None else order[at]
+            if not np.array_equal(keys[pos], kp_keys):  # an entry outside K's pattern: the general way
+                return (K + Kp)[self.free][:, self.free].tocsr()
+            data = data.copy()
+            np.add.at(data, pos, Kp.data)
         idx, indices, indptr = self._gather
         n = len(self.free)
-        return sp.csr_matrix((K.data[idx], indices, indptr), shape=(n, n))
+        return sp.csr_matrix((data[idx], indices, indptr), shape=(n, n))
 
 
 class _Amg:

@@ -76,6 +76,36 @@ def test_pressure_merit_is_the_total_energy_whose_gradient_is_the_residual():
     assert not _Problem(nh, dofs, np.zeros(dofs.size), faces[1:], pf[1:]).conservative
 
 
+def test_condensed_tangent_with_a_follower_load_is_k_plus_kp_restricted_to_the_free_dofs():
+    """The pressure case's condensed tangent (Kp scattered into K's pattern, then gathered) is exactly
+    (K + Kp)[free][:, free], with and without the load stiffness, and when Kp reaches outside K's
+    pattern (the general path)."""
+    import scipy.sparse as sp
+
+    from solver.hyperelastic import follower_pressure
+    from solver.newton import _Problem
+
+    p, t = jittered_box(n=4)
+    faces = box_surface(p, t)
+    nh = NeoHookean(p, t, *fem.lame_parameters(30.0, 0.4))
+    bot = np.flatnonzero(p[:, 2] < 1e-9)
+    dofs = (3 * bot[:, None] + np.arange(3)).ravel()
+    prob = _Problem(nh, dofs, np.zeros(dofs.size), faces, -0.5)
+    u = 0.05 * np.sin(p / 3.0).ravel()
+    u[dofs] = 0.0
+    st = nh.state(u)
+    _, Kp = follower_pressure(p, u, faces, -0.35)
+    K = nh.tangent(st)
+    free = prob.free
+    for extra in (None, Kp, None, Kp):   # the gather is cached across calls, with and without Kp
+        want = (K if extra is None else K + extra)[free][:, free].toarray()
+        np.testing.assert_array_equal(prob.condensed_tangent(st, extra).toarray(), want)
+    far = sp.csr_matrix(([1.0], ([free[0]], [free[-1]])), shape=K.shape)  # two nodes in no common tet
+    assert K[free[0], free[-1]] == 0
+    np.testing.assert_array_equal(prob.condensed_tangent(st, Kp + far).toarray(),
+                                  (K + Kp + far)[free][:, free].toarray())
+
+
 def test_newton_failure_raises_with_report(twisted):
     p, t, lam, mu, dofs, vals, u_lin = twisted
     nh = NeoHookean(p, t, lam, mu)

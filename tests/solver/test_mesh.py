@@ -270,3 +270,27 @@ def test_parametric_load_is_the_same_on_a_z_flipped_grid(case):
     b = parametric_displacement(pts, labels_f, flipped, sc.load)
     assert np.abs(a).max() > 0.5
     np.testing.assert_allclose(b, a, atol=1e-6)
+
+
+def test_face_partners_packed_keys_match_the_row_unique_path(case):
+    """The packed-key pairing of faces (a 1M-tet mesh's hot spot) gives exactly the pairs np.unique over
+    rows gives (the path for meshes of 2**21 nodes or more), and every pair is one face seen from both sides."""
+    import solver.mesh as M
+
+    sc, anat, _ = case
+    _, t, _ = refine_box(anat.labels, anat.grid, sc.materials, sc.mesh, 1.0)
+    fl, owner, partner = M._face_partners(t)
+    a, b = M._pairs_packed(fl)
+    ra, rb = M._pairs_rows(fl)
+    def pairs(x, y):  # rows (smaller, larger), in row order
+        p = np.sort(np.stack([x, y], 1), axis=1)
+        return p[np.lexsort((p[:, 1], p[:, 0]))]
+    np.testing.assert_array_equal(pairs(a, b), pairs(ra, rb))
+    assert a.size > 0 and np.array_equal(np.sort(fl[a], axis=1), np.sort(fl[b], axis=1))
+    inner = partner >= 0
+    assert inner.sum() == 2 * a.size and (partner != owner).all()
+    # every face is in one tet or two (conforming), and the tet across a face has its three nodes
+    assert np.unique(np.concatenate([a, b])).size == 2 * a.size
+    across = t[partner[inner]]
+    for j in range(3):
+        assert (across == fl[inner][:, j:j + 1]).any(axis=1).all()
