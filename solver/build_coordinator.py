@@ -107,13 +107,56 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
     return r
 
 
+class _LocalResult:
+    """A case built in a local worker process, waited for as a Celery result is."""
+
+    def __init__(self, future):
+        self.future = future
+
+    def get(self, propagate: bool = False, interval: float = 0.5):
+        """The task's status dict, or the exception that ended it (raised if ``propagate``)."""
+        try:
+            return self.future.result()
+        except Exception as exc:  # a worker process that died (BrokenProcessPool) or raised
+            if propagate:
+                raise
+            return exc
+
+
+class LocalPool:
+    """``build-suite --jobs N``: the coordinator's queue as N worker processes on this machine.
+
+    The same coordinator (suite order, independence checks, staged bundles renamed only once every
+    case is in, manifests) with :func:`solver.distributed.build_case_job` run in a process pool
+    instead of on a broker: the bundles are those of the one-process build. Processes are spawned
+    (not forked), so each imports the solver afresh, as a build worker does; a suite registered at
+    run time (``register_spec``) travels with each task's spec."""
+
+    def __init__(self, jobs: int):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        self.jobs = int(jobs)
+        self.executor = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+
+    def send_task(self, name: str, args=(), queue: str | None = None) -> _LocalResult:
+        """Start ``build_case_job(*args)`` in a free process (``name`` and ``queue`` as Celery's, unused)."""
+        return _LocalResult(self.executor.submit(d.build_case_job, *args))
+
+    def close(self) -> None:
+        """Wait for the running cases and end the processes (cases not started are dropped)."""
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
 def build_suite_distributed(name: str, out_dir: str | Path | None = None, force: bool = False,
-                            progress: bool = True, only: list[str] | None = None) -> dict:
+                            progress: bool = True, only: list[str] | None = None, public_only: bool = False,
+                            app=None) -> dict:
     """Build suite ``name`` (both splits) on the build workers into ``out_dir/<suite>/<case_id>.h5``.
 
     As ``suites.build_suite``: existing bundles are skipped unless ``force``; the summary names where
-    the hidden split's secret came from, never the secret. Raises ``distributed.BrokerMissingError``
-    without ``PHYSREG_BROKER_URL``, ``KeyError`` for an unknown suite. ``only``: build these case ids alone
+    the hidden split's secret came from, never the secret; ``public_only`` builds the public split alone.
+    Raises ``distributed.BrokerMissingError`` without ``PHYSREG_BROKER_URL`` (unless ``app``, e.g. a
+    :class:`LocalPool`, is given), ``KeyError`` for an unknown suite. ``only``: build these case ids alone
     (compared with each other only; a subset writes no manifest), as benchmarks do.
     """
     from . import suites
@@ -121,12 +164,17 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
 
     if name not in suites.SUITES:
         raise KeyError(f"unknown suite {name!r}; known suites: {', '.join(sorted(suites.SUITES))}")
-    app = d.client_app()
+    app = app if app is not None else d.client_app()
     out = Path(out_dir).resolve() if out_dir else suites.default_out_dir()
-    out_arg = str(out) if out_dir else None  # None: each worker's own <PHYSREG_DATA_DIR>/cases (its mount)
-    secret, source = suites.resolve_secret(out / f"{name}-test", force)
+    if public_only:
+        secret, source = None, "not built (public split only)"
+    else:
+        secret, source = suites.resolve_secret(out / f"{name}-test", force)
+    local = isinstance(app, LocalPool)
+    # None: each worker's own <PHYSREG_DATA_DIR>/cases (its mount); local processes share this one's
+    out_arg = str(out) if (out_dir or local) else None
     log.info("hidden split %s-test: secret %s", name, source)
-    scenes = suites.split_scenes(name, "train") + suites.split_scenes(name, "test", secret)
+    scenes = suites.split_scenes(name, "train") + ([] if public_only else suites.split_scenes(name, "test", secret))
     if only is not None:
         unknown = set(only) - {sc.case_id for sc in scenes}
         if unknown:
@@ -159,6 +207,7 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
     return {"suite": name, "out": str(out), "suites": suite_names, "n_cases": len(scenes), "built": r["built"],
             "secret_source": source, "skipped": [sc.case_id for sc in scenes if sc.case_id in skipped],
             "failed": r["failed"], "beyond_model": r["beyond_model"], "time_s": time.perf_counter() - t0,
-            "distributed": True, "queue": d.queue_name(), "workers": r["workers"], "manifests": manifests,
+            "distributed": not local, "queue": f"local ({app.jobs} processes)" if local else d.queue_name(),
+            "workers": r["workers"], "manifests": manifests,
             "rebuilt_for_independence": r["rebuilt_for_independence"],
             "temp_files": d.sweep_temp([out / s for s in suite_names])}

@@ -8,11 +8,21 @@ import sys
 def _build_suite(args) -> int:
     from .suites import build_suite_command
 
-    if not args.distributed:
-        return build_suite_command(args)
-    if args.public_only:
-        sys.stderr.write("error: --public-only builds in this process; drop --distributed, or build both splits\n")
+    jobs = getattr(args, "jobs", 1)
+    if jobs < 1:
+        sys.stderr.write(f"error: --jobs must be at least 1 (got {jobs})\n")
         return 2
+    if args.distributed and jobs > 1:
+        sys.stderr.write("error: --jobs sets local worker processes; with --distributed, start `physreg "
+                         "build-worker` processes instead\n")
+        return 2
+    if not args.distributed:
+        if jobs == 1:
+            return build_suite_command(args)
+        from functools import partial
+
+        from .build_coordinator import LocalPool, build_suite_distributed
+        return build_suite_command(args, builder=partial(build_suite_distributed, app=LocalPool(jobs)))
     from .build_coordinator import build_suite_distributed
     from .distributed import BrokerMissingError, settings
 
@@ -55,6 +65,9 @@ def register(sub) -> None:
     s.add_argument("--json", action="store_true", help="print one JSON summary object")
     s.add_argument("--public-only", action="store_true",
                    help="build the public split only (the same bundles as a full build; no hidden split, no secret)")
+    s.add_argument("--jobs", type=int, default=1,
+                   help="cases built at once by local worker processes (default 1: in this process; each "
+                        "process of a 2 mm suite peaks at about 7 GB)")
     s.add_argument("--distributed", action="store_true",
                    help="one Celery task per case on PHYSREG_BROKER_URL, built by `physreg build-worker` processes")
     s.set_defaults(func=_build_suite)

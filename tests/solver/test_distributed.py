@@ -171,13 +171,50 @@ def test_distributed_without_a_broker_is_refused_and_builds_nothing(tmp_path):
     assert not any(tmp_path.rglob("*"))
 
 
-def test_public_only_is_refused_with_distributed(tmp_path):
-    """``--public-only`` builds in-process: with ``--distributed`` it is exit 2 with a message, and nothing is written."""
+def test_jobs_with_distributed_is_refused(tmp_path):
+    """``--jobs`` starts local worker processes: with ``--distributed`` it is exit 2 with a message, nothing written."""
     env = {**os.environ, "PHYSREG_DATA_DIR": str(tmp_path)}
-    r = subprocess.run([sys.executable, "-m", "physreg", "build-suite", "pelvis-quick", "--distributed", "--public-only"],
+    r = subprocess.run([sys.executable, "-m", "physreg", "build-suite", "pelvis-quick", "--distributed", "--jobs", "2"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "--public-only" in r.stderr
+    assert r.returncode == 2 and "--jobs" in r.stderr and "build-worker" in r.stderr
     assert not any(tmp_path.rglob("*"))
+
+
+def test_local_jobs_build_the_one_process_bundles(tmp_path, monkeypatch):
+    """``build-suite --jobs 2``: the coordinator with two spawned local processes builds every case of both
+    splits, bit for bit the bundles of the one-process build with the same secret, each recording the cases
+    before it as compared with; the manifests list them and no staged file or secret file is left.
+    ``--public-only`` builds the public split alone, the same bundles again."""
+    from solver.build_coordinator import LocalPool, build_suite_distributed
+
+    monkeypatch.setitem(suites.SUITES, "tiny", TINY)
+    monkeypatch.setenv(suites.SECRET_ENV, "a-secret-for-this-test-only")
+    res = build_suite_distributed("tiny", tmp_path / "jobs", progress=False, app=LocalPool(2))
+    assert not res["failed"] and len(res["built"]) == res["n_cases"] == 4, res
+    assert res["distributed"] is False and res["queue"] == "local (2 processes)"
+    assert len({b["worker"] for b in res["built"]}) == 2 and os.getpid() not in {
+        int(b["worker"].rsplit(":", 1)[1]) for b in res["built"]}
+    seq = suites.build_suite("tiny", tmp_path / "one", progress=False)
+    assert not seq["failed"] and len(seq["built"]) == 4
+    pub = build_suite_distributed("tiny", tmp_path / "pub", progress=False, public_only=True, app=LocalPool(2))
+    assert [b["case_id"] for b in pub["built"]] == ["tiny-c00-exp1", "tiny-c00-exp2"] and pub["manifests"].keys() == {"tiny"}
+    order = [b["case_id"] for b in seq["built"]]
+    for k, cid in enumerate(order):
+        suite = cid.rsplit("-c00", 1)[0]
+        dirs = ["jobs", "one"] + (["pub"] if suite == "tiny" else [])
+        readers = [BundleReader(tmp_path / d / suite / f"{cid}.h5") for d in dirs]
+        try:
+            for b in readers[1:]:
+                for key in ("truth/forward", "truth/inverse", "deformed/image"):
+                    assert np.array_equal(readers[0].array(key), b.array(key)), (cid, key)
+            assert readers[0].stats["independence"]["compared_with"] == k
+            assert readers[1].stats["independence"]["compared_with"] == k
+        finally:
+            for b in readers:
+                b.close()
+    manifest = json.loads((tmp_path / "jobs" / "tiny-test" / "manifest.json").read_text())
+    assert [c["case_id"] for c in manifest["cases"]] == ["tiny-test-c00-exp1", "tiny-test-c00-exp2"]
+    assert not list(tmp_path.rglob("*.staged")) and not list(tmp_path.rglob(".build-secret"))
 
 
 def test_unknown_case_of_a_subset_is_refused(broker, tmp_path):
