@@ -164,14 +164,9 @@ def assembly_speed(nh, u, lam, mu, repeats: int = 5) -> dict:
 def run(case_id: str, fine_voxels: float | None, repeats: int = 2, stage_only: bool = False) -> dict:
     """Cost of the neo-Hookean solve against the linear one on a case: solve stage, and the whole case unless
     ``stage_only``."""
-    from solver import mesh as solver_mesh
     from solver.anatomy import build_anatomy
     from solver.suites import suite_scenes
 
-    # every timed run meshes from scratch, as a case's first build in a process does (a suite build
-    # reuses one anatomy's meshes across its cases: solver.mesh.MESH_CACHE_SIZE)
-    solver_mesh.MESH_CACHE_SIZE = 0
-    solver_mesh._MESH_CACHE.clear()
     suite = case_id.rsplit("-c", 1)[0]
     scene = next(s for s in suite_scenes(suite) if s.case_id == case_id)
     h = fine_voxels if fine_voxels is not None else scene.mesh.levels[-1]

@@ -26,11 +26,8 @@ of the image ROI, over which strain statistics are taken.
 """
 from __future__ import annotations
 
-import copy
-import hashlib
 import logging
 import time
-from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -292,54 +289,9 @@ def _surface_sets(keep, new_id, used, p_idx, grid: Grid, fl, owner, partner, mat
     return {k: v.astype(np.int32) for k, v in sets.items()}, faces
 
 
-# The meshes built last in this process, by content (labels, grid, materials, settings, size, box): the
-# cases of one anatomy (its five loads, and any redrawn load) share their meshes at every level. A
-# pelvis-v1 case meshes three levels in 11 to 15 s, most of it the 1 mm level; a 2 mm level's mesh is
-# about 30 MB. Each hit returns a copy, so no caller can change another's mesh.
-MESH_CACHE_SIZE = 8
-_MESH_CACHE: OrderedDict[bytes, PelvisMesh] = OrderedDict()
-
-
-def _dumped(obj) -> str:
-    return obj.model_dump_json() if hasattr(obj, "model_dump_json") else repr(obj)
-
-
-def mesh_key(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
-             box_margin_mm: float | None = None) -> bytes:
-    """A digest of everything ``build_mesh`` reads: two calls with the same key build the same mesh."""
-    lab = np.ascontiguousarray(labels)
-    h = hashlib.blake2b(digest_size=20)
-    h.update(repr((lab.shape, lab.dtype.str, grid.size, grid.spacing, grid.origin, grid.direction,
-                   float(fine_voxels), box_margin(settings, box_margin_mm))).encode())
-    h.update(_dumped(settings).encode())
-    h.update(repr(sorted((int(k), _dumped(m)) for k, m in materials.items())).encode())
-    h.update(lab.tobytes())
-    return h.digest()
-
-
 def build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
                box_margin_mm: float | None = None) -> PelvisMesh:
-    """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc); a mesh
-    built before in this process with the same inputs is returned as a copy (``info["cached"]``)."""
-    t0 = time.perf_counter()
-    key = mesh_key(labels, grid, materials, settings, fine_voxels, box_margin_mm)
-    if key in _MESH_CACHE:
-        _MESH_CACHE.move_to_end(key)
-        mesh = copy.deepcopy(_MESH_CACHE[key])
-        mesh.info.update(cached=True, time_s=time.perf_counter() - t0)
-        log.info("mesh fine=%.3g vox: %d nodes, %d tets (built before in this process)", fine_voxels,
-                 mesh.n_nodes, mesh.n_tets)
-        return mesh
-    mesh = _build_mesh(labels, grid, materials, settings, fine_voxels, box_margin_mm)
-    if MESH_CACHE_SIZE > 0:
-        _MESH_CACHE[key] = copy.deepcopy(mesh)
-        while len(_MESH_CACHE) > MESH_CACHE_SIZE:
-            _MESH_CACHE.popitem(last=False)
-    return mesh
-
-
-def _build_mesh(labels: np.ndarray, grid: Grid, materials: dict, settings, fine_voxels: float,
-                box_margin_mm: float | None = None) -> PelvisMesh:
+    """Mesh the elastic part of ``labels`` at interface size ``fine_voxels`` (see module doc)."""
     t0 = time.perf_counter()
     p_idx, t_all, rounds = refine_box(labels, grid, materials, settings, fine_voxels, box_margin_mm)
     t_refine = time.perf_counter() - t0

@@ -294,31 +294,3 @@ def test_face_partners_packed_keys_match_the_row_unique_path(case):
     across = t[partner[inner]]
     for j in range(3):
         assert (across == fl[inner][:, j:j + 1]).any(axis=1).all()
-
-
-def test_a_mesh_built_before_is_returned_as_an_equal_copy(case, monkeypatch):
-    """The same inputs give the cached mesh: equal arrays and sets, marked ``cached``, and a copy (changing
-    it changes no later mesh); other labels or another size miss the cache."""
-    import solver.mesh as M
-
-    sc, anat, _ = case
-    monkeypatch.setattr(M, "_MESH_CACHE", M.OrderedDict())
-    built = build_mesh(anat.labels, anat.grid, sc.materials, sc.mesh, 2.0)
-    assert "cached" not in built.info and len(M._MESH_CACHE) == 1
-    again = build_mesh(anat.labels.copy(), anat.grid, sc.materials, sc.mesh, 2.0)
-    assert again.info["cached"] is True
-    for a, b in ((built.nodes, again.nodes), (built.tets, again.tets), (built.material, again.material),
-                 (built.in_roi, again.in_roi)):
-        np.testing.assert_array_equal(a, b)
-    assert built.sets.keys() == again.sets.keys() and all(np.array_equal(built.sets[k], again.sets[k]) for k in built.sets)
-    again.nodes[:] = 0.0
-    again.sets["prostate"][:] = -1
-    third = build_mesh(anat.labels, anat.grid, sc.materials, sc.mesh, 2.0)
-    np.testing.assert_array_equal(third.nodes, built.nodes)
-    np.testing.assert_array_equal(third.sets["prostate"], built.sets["prostate"])
-    other = anat.labels.copy()
-    other[other == L.PROSTATE] = L.SOFT_TISSUE
-    assert M.mesh_key(other, anat.grid, sc.materials, sc.mesh, 2.0) != M.mesh_key(
-        anat.labels, anat.grid, sc.materials, sc.mesh, 2.0)
-    assert "cached" not in build_mesh(anat.labels, anat.grid, sc.materials, sc.mesh, 1.0).info
-    assert "cached" not in build_mesh(other, anat.grid, sc.materials, sc.mesh, 2.0).info
