@@ -67,7 +67,8 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
 
     accepted, order = {}, []  # case id -> (forward, valid); [{"suite", "case_id"}] in suite order
     r = {"built": [], "failed": [], "beyond_model": [], "workers": set(), "rebuilt_for_independence": []}
-    for sc in tqdm(scenes, desc=f"{name} (distributed)", unit="case", disable=not progress):
+    for sc in tqdm(scenes, desc=f"{name} ({'local processes' if isinstance(app, LocalPool) else 'distributed'})",
+                   unit="case", disable=not progress):
         cid, final = sc.case_id, bundle_path(out, sc)
         ref = {"suite": sc.suite, "case_id": cid}
         if cid in skipped:
@@ -123,6 +124,22 @@ class _LocalResult:
             return exc
 
 
+def _quiet_loggers() -> dict:
+    """Loggers set above the root's level here (the CLI quiets library loggers), by name."""
+    root = logging.getLogger().getEffectiveLevel()
+    return {n: lg.level for n, lg in logging.root.manager.loggerDict.items()
+            if isinstance(lg, logging.Logger) and lg.level > root}
+
+
+def _log_like_parent(level: int, quiet: dict) -> None:
+    """A local build process logs to stderr as the coordinator does, its pid in each line (a redraw is
+    logged by the process that draws it)."""
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s[%(process)d]: %(message)s",
+                        force=True)
+    for name, lvl in quiet.items():
+        logging.getLogger(name).setLevel(lvl)
+
+
 class LocalPool:
     """``build-suite --jobs N``: the coordinator's queue as N worker processes on this machine.
 
@@ -137,7 +154,10 @@ class LocalPool:
         from concurrent.futures import ProcessPoolExecutor
 
         self.jobs = int(jobs)
-        self.executor = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"))
+        root = logging.getLogger()
+        self.executor = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
+                                            initializer=_log_like_parent,
+                                            initargs=(root.getEffectiveLevel(), _quiet_loggers()))
 
     def send_task(self, name: str, args=(), queue: str | None = None) -> _LocalResult:
         """Start ``build_case_job(*args)`` in a free process (``name`` and ``queue`` as Celery's, unused)."""
@@ -186,8 +206,8 @@ def build_suite_distributed(name: str, out_dir: str | Path | None = None, force:
     try:
         skipped = {sc.case_id for sc in scenes if bundle_path(out, sc).exists() and not force}
         pending = {sc.case_id: _send(app, _job(name, spec, sc, out_arg)) for sc in scenes if sc.case_id not in skipped}
-        log.info("%s: %d case task(s) sent to queue %s, %d skipped (exist)", name, len(pending), d.queue_name(),
-                 len(skipped))
+        log.info("%s: %d case task(s) sent to %s, %d skipped (exist)", name, len(pending),
+                 f"{app.jobs} local processes" if local else f"queue {d.queue_name()}", len(skipped))
         r = _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress)
     finally:
         if secret_file is not None:

@@ -67,7 +67,7 @@ def register(sub) -> None:
                    help="build the public split only (the same bundles as a full build; no hidden split, no secret)")
     s.add_argument("--jobs", type=int, default=1,
                    help="cases built at once by local worker processes (default 1: in this process; each "
-                        "process of a 2 mm suite peaks at about 7 GB)")
+                        "process of a 2 mm suite peaks at about 5 GB)")
     s.add_argument("--distributed", action="store_true",
                    help="one Celery task per case on PHYSREG_BROKER_URL, built by `physreg build-worker` processes")
     s.set_defaults(func=_build_suite)

@@ -180,20 +180,28 @@ def test_jobs_with_distributed_is_refused(tmp_path):
     assert not any(tmp_path.rglob("*"))
 
 
-def test_local_jobs_build_the_one_process_bundles(tmp_path, monkeypatch):
+def test_local_jobs_build_the_one_process_bundles(tmp_path, monkeypatch, capfd, caplog):
     """``build-suite --jobs 2``: the coordinator with two spawned local processes builds every case of both
     splits, bit for bit the bundles of the one-process build with the same secret, each recording the cases
     before it as compared with; the manifests list them and no staged file or secret file is left.
-    ``--public-only`` builds the public split alone, the same bundles again."""
+    ``--public-only`` builds the public split alone, the same bundles again. The processes log as the
+    coordinator does, at its level, their pid in each line."""
+    import logging
+
     from solver.build_coordinator import LocalPool, build_suite_distributed
+
+    caplog.set_level(logging.INFO)
 
     monkeypatch.setitem(suites.SUITES, "tiny", TINY)
     monkeypatch.setenv(suites.SECRET_ENV, "a-secret-for-this-test-only")
     res = build_suite_distributed("tiny", tmp_path / "jobs", progress=False, app=LocalPool(2))
     assert not res["failed"] and len(res["built"]) == res["n_cases"] == 4, res
     assert res["distributed"] is False and res["queue"] == "local (2 processes)"
-    assert len({b["worker"] for b in res["built"]}) == 2 and os.getpid() not in {
-        int(b["worker"].rsplit(":", 1)[1]) for b in res["built"]}
+    pids = {int(b["worker"].rsplit(":", 1)[1]) for b in res["built"]}
+    assert len(pids) == 2 and os.getpid() not in pids
+    err = capfd.readouterr().err
+    for b in res["built"]:
+        assert f"solver.distributed[{b['worker'].rsplit(':', 1)[1]}]: building case {b['case_id']} " in err, err[-3000:]
     seq = suites.build_suite("tiny", tmp_path / "one", progress=False)
     assert not seq["failed"] and len(seq["built"]) == 4
     pub = build_suite_distributed("tiny", tmp_path / "pub", progress=False, public_only=True, app=LocalPool(2))
