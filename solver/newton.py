@@ -120,7 +120,7 @@ class _Problem:
         if Kp is not None:
             # the load stiffness couples nodes of one face, which share a tet: its entries fall in K's
             # pattern, so they are added into K's data and the condensed matrix is gathered as without it
-            # (fancy-indexing K + Kp each Newton iteration took 12 of 188 s on pelvis-v1 c00-exp2)
+            # (pelvis-v1 c00-exp2: 0.15 s per Newton iteration, against 0.25-0.29 s to fancy-index K + Kp)
             Kp = Kp.tocsr()
             kp_rows = np.repeat(np.arange(Kp.shape[0], dtype=np.int64), np.diff(Kp.indptr))
             kp_keys = kp_rows * K.shape[1] + Kp.indices
