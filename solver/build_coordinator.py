@@ -8,9 +8,12 @@ writes each suite's manifest once every case is there and readable. The summary 
 """
 from __future__ import annotations
 
+import heapq
+import itertools
 import json
 import logging
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -147,7 +150,13 @@ class LocalPool:
     case is in, manifests) with :func:`solver.distributed.build_case_job` run in a process pool
     instead of on a broker: the bundles are those of the one-process build. Processes are spawned
     (not forked), so each imports the solver afresh, as a build worker does; a suite registered at
-    run time (``register_spec``) travels with each task's spec."""
+    run time (``register_spec``) travels with each task's spec.
+
+    A case is handed to a process only when one is free, and a case built again for independence
+    (its job has ``compare_with``) goes before every case not started yet. The coordinator waits for
+    that rebuild before it checks the next case, so in a FIFO queue it ran after all the others, alone:
+    pelvis-v1 --jobs 2 spent its last 19 min on one such rebuild with the second process idle. The
+    order in which cases start does not change a bundle (each is built from its own job)."""
 
     def __init__(self, jobs: int):
         import multiprocessing as mp
@@ -158,13 +167,72 @@ class LocalPool:
         self.executor = ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
                                             initializer=_log_like_parent,
                                             initargs=(root.getEffectiveLevel(), _quiet_loggers()))
+        self._heap, self._seq = [], itertools.count()  # (rank, sequence, args, result) of cases not started
+        self._cv, self._free, self._closed = threading.Condition(), self.jobs, False
+        self.started: list = []  # the jobs' case ids in the order they went to a process
+        self._thread = threading.Thread(target=self._dispatch, name="physreg-local-pool", daemon=True)
+        self._thread.start()
 
     def send_task(self, name: str, args=(), queue: str | None = None) -> _LocalResult:
-        """Start ``build_case_job(*args)`` in a free process (``name`` and ``queue`` as Celery's, unused)."""
-        return _LocalResult(self.executor.submit(d.build_case_job, *args))
+        """Queue ``build_case_job(*args)`` for the next free process (``name`` and ``queue`` as Celery's,
+        unused); a rebuild for independence (``compare_with`` set) goes first."""
+        from concurrent.futures import Future
+
+        out = Future()
+        job = args[0] if args else {}
+        rank = 0 if isinstance(job, dict) and job.get("compare_with") is not None else 1
+        with self._cv:
+            heapq.heappush(self._heap, (rank, next(self._seq), args, out))
+            self._cv.notify_all()
+        return _LocalResult(out)
+
+    def _dispatch(self) -> None:
+        """Hand the most urgent queued case to each process that falls free."""
+        while True:
+            with self._cv:
+                self._cv.wait_for(lambda: self._closed or (self._free > 0 and self._heap))
+                if self._closed:
+                    return
+                rank, _, args, out = heapq.heappop(self._heap)
+                self._free -= 1
+                self.started.append(args[0].get("case_id") if args and isinstance(args[0], dict) else None)
+            if rank == 0:
+                log.info("case %s built again for independence: started before the %d case(s) waiting",
+                         self.started[-1], len(self._heap))
+            if not out.set_running_or_notify_cancel():
+                self._release()
+                continue
+            try:
+                fut = self.executor.submit(d.build_case_job, *args)
+            except Exception as exc:  # the pool is broken or shut down
+                out.set_exception(exc)
+                self._release()
+                continue
+            fut.add_done_callback(lambda f, out=out: self._finish(f, out))
+
+    def _finish(self, fut, out) -> None:
+        exc = fut.exception()
+        if exc is not None:
+            out.set_exception(exc)
+        else:
+            out.set_result(fut.result())
+        self._release()
+
+    def _release(self) -> None:
+        with self._cv:
+            self._free += 1
+            self._cv.notify_all()
 
     def close(self) -> None:
         """Wait for the running cases and end the processes (cases not started are dropped)."""
+        with self._cv:
+            self._closed = True
+            dropped = [item[3] for item in self._heap]
+            self._heap.clear()
+            self._cv.notify_all()
+        for out in dropped:
+            out.cancel()
+        self._thread.join()
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 

@@ -249,3 +249,21 @@ def test_each_build_publishes_with_the_environment_of_its_start(broker, monkeypa
             app.close()
         seen.append(sorted(key.decode() for key in r.scan_iter(match=f"{prefix}*")))
     assert all(any(key.endswith(distributed.queue_name()) for key in keys) for keys in seen), seen
+
+
+def test_local_pool_starts_a_rebuild_before_the_cases_waiting():
+    """``--jobs``: a case built again for independence (its job has ``compare_with``) is handed to the next
+    free process before the cases queued earlier, which then start in the order sent; every result comes
+    back (here the jobs are malformed, so each is the exception its process raised)."""
+    from solver.build_coordinator import LocalPool
+
+    pool = LocalPool(1)
+    try:
+        with pool._cv:  # queue all four before the dispatcher hands out the first
+            first = [pool.send_task("t", args=[{"case_id": c}]) for c in ("a", "b", "c")]
+            again = pool.send_task("t", args=[{"case_id": "r", "compare_with": []}])
+        outs = [res.get(propagate=False) for res in first + [again]]
+    finally:
+        pool.close()
+    assert pool.started == ["r", "a", "b", "c"]
+    assert all(isinstance(o, KeyError) for o in outs), outs
