@@ -164,7 +164,8 @@ def build_case_job(job: dict) -> dict:
         src = staged_path(final) if staged_path(final).exists() else final
         accepted[other["case_id"]] = truth_of(src, other["case_id"])
     try:
-        path = suites.build_one(sc, out_dir, secret, accepted, path=staged_path(bundle_path(out_dir, sc)))
+        path = suites.build_one(sc, out_dir, secret, accepted, path=staged_path(bundle_path(out_dir, sc)),
+                                known_unsolvable=job.get("known_unsolvable") or ())
     except (FoldedFieldError, NewtonError) as exc:
         status = "beyond_model" if suites.is_upper_ladder_rung(sc) else "failed"
         log.warning("case %s: %s (%s)", cid, status, type(exc).__name__)

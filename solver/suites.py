@@ -210,7 +210,13 @@ def motion_in_range(sc: Scene, stats: dict) -> bool:
     return u is not None and EXP1_PROSTATE_MM[0] <= u <= EXP1_PROSTATE_MM[1]
 
 
-def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
+def _draw_of(entry: str) -> int | None:
+    """The draw index of an ``unsolvable_draws`` entry ("draw 3: Newton did not converge ..."), else None."""
+    head = str(entry).split(":", 1)[0].split()
+    return int(head[1]) if len(head) == 2 and head[0] == "draw" and head[1].isdigit() else None
+
+
+def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_unsolvable=()):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
     its prostate motion is outside its experiment's range (``motion_in_range``), or its drawn data
     fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw its load (at most
@@ -219,7 +225,9 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
     When no draw meets both rules, the solvable draw that best does is shipped (motion in range
     first, then the lowest largest correlation), with a warning (``stats["independence"]["shipped_draw"]``);
     when no draw is solvable, the last error is raised. ``accepted``: case id -> (forward (Z,Y,X,3), valid (Z,Y,X)) of the cases built
-    so far; the caller adds this one.
+    so far; the caller adds this one. ``known_unsolvable``: the ``unsolvable_draws`` entries of an earlier
+    attempt at this scene (a rebuild for independence): those draws are not solved again, their entries
+    are kept as they were (a draw's solvability does not depend on the cases it is compared with).
     """
     from .hyperelastic import FoldedFieldError
     from .newton import NewtonError
@@ -227,7 +235,14 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict):
 
     unsolvable = []  # draws whose data no model solves without folding: redrawn like correlated ones
     best, error, tried, motion = None, None, [], []
+    known = {d: e for e in known_unsolvable if (d := _draw_of(e)) is not None}
     for draw in range(MAX_REDRAWS + 1):
+        if draw in known:
+            log.info("case %s (draw %d) is known not to solve (an earlier attempt): drawing its load again",
+                     sc.case_id, draw)
+            unsolvable.append(known[draw])
+            error = NewtonError(known[draw], {})
+            continue
         cand = sc if draw == 0 else redrawn(sc, draw, secret)
         try:
             case = simulate(cand, progress=False).case
@@ -284,13 +299,15 @@ def _remember(accepted: dict, path: Path) -> None:
         log.warning("%s: unreadable, not compared for independence", path.name)
 
 
-def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path: Path | None = None) -> Path:
+def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path: Path | None = None,
+              known_unsolvable=()) -> Path:
     """Simulate ``sc`` (load redrawn while it correlates with ``accepted``) and write its bundle atomically
-    to ``path`` (default ``<out_dir>/<suite>/<case_id>.h5``); ``accepted`` gains this case's field."""
+    to ``path`` (default ``<out_dir>/<suite>/<case_id>.h5``); ``accepted`` gains this case's field.
+    ``known_unsolvable``: as for :func:`simulate_independent`."""
     from .bundle import write_bundle
     from .pipeline import bundle_path
 
-    case, sc = simulate_independent(sc, secret, accepted)
+    case, sc = simulate_independent(sc, secret, accepted, known_unsolvable)
     accepted[sc.case_id] = (case.forward, case.valid)
     if sc.visibility == "hidden":
         case.suite_secret = secret

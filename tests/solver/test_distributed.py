@@ -267,3 +267,23 @@ def test_local_pool_starts_a_rebuild_before_the_cases_waiting():
         pool.close()
     assert pool.started == ["r", "a", "b", "c"]
     assert all(isinstance(o, KeyError) for o in outs), outs
+
+
+def test_a_rebuild_is_told_the_draws_its_first_attempt_could_not_solve(tmp_path):
+    """The coordinator reads a staged bundle's ``stats.independence.unsolvable_draws`` (the root ``stats``
+    attribute, as written by solver.bundle) into the rebuild's job; none recorded reads as an empty list."""
+    import h5py
+
+    from solver.build_coordinator import _job, _unsolvable_draws
+
+    staged = tmp_path / "case.h5.staged"
+    entries = ["draw 0: Newton did not converge: reached load 0.97 of 1", "draw 2: the prescribed ..."]
+    with h5py.File(staged, "w") as f:
+        f.attrs["stats"] = json.dumps({"independence": {"unsolvable_draws": entries, "redraws": 3}})
+    assert _unsolvable_draws(staged) == entries
+    with h5py.File(staged, "w") as f:
+        f.attrs["stats"] = json.dumps({"dof": 3})
+    assert _unsolvable_draws(staged) == []
+    sc = suites.split_scenes("pelvis-quick", "train")[0]
+    job = _job("pelvis-quick", {}, sc, None, compare_with=[], known_unsolvable=entries)
+    assert job["known_unsolvable"] == entries and job["compare_with"] == []

@@ -143,6 +143,39 @@ def test_when_every_draw_correlates_the_least_correlated_solvable_draw_is_shippe
     assert used.tags["draw"] == 2
 
 
+def test_a_rebuild_does_not_solve_the_draws_known_not_to(monkeypatch):
+    """A case built again for independence is given the unsolvable draws of its first attempt: those draws
+    are not simulated again and keep their entries, so its stats are those of a one-process build."""
+    from types import SimpleNamespace
+
+    from solver import pipeline
+    from solver.newton import NewtonError
+
+    rng = np.random.default_rng(7)
+    base, valid = rng.standard_normal((6, 5, 4, 3)), np.ones((6, 5, 4), bool)
+    solved = []
+
+    def fake(scene, progress=False):
+        k = scene.tags["draw"]
+        solved.append(k)
+        if k == 0:
+            raise NewtonError("Newton did not converge: reached load 0.97 of 1", {})
+        return SimpleNamespace(case=SimpleNamespace(forward=rng.standard_normal((6, 5, 4, 3)), valid=valid,
+                                                    stats={"prostate_mean_displacement_mm": 7.0}))
+
+    monkeypatch.setattr(pipeline, "simulate", fake)
+    sc = suites.split_scenes("pelvis-quick", "train")[0]
+    first, _ = suites.simulate_independent(sc, None, {})
+    assert solved == [0, 1] and first.stats["independence"]["shipped_draw"] == 1
+    known = first.stats["independence"]["unsolvable_draws"]
+    assert known == ["draw 0: Newton did not converge: reached load 0.97 of 1"]
+    solved.clear()
+    again, used = suites.simulate_independent(sc, None, {"earlier": (base, valid)}, known_unsolvable=known)
+    assert solved == [1] and used.tags["draw"] == 1
+    assert again.stats["independence"]["unsolvable_draws"] == known
+    assert suites._draw_of("draw 12: x") == 12 and suites._draw_of("no draw here") is None
+
+
 def test_only_experiment_1_has_a_motion_range():
     exp1, exp2 = suites.split_scenes("pelvis-quick", "train")[:2]
     assert exp1.load.kind == "match" and exp2.load.kind == "pressure"
