@@ -225,3 +225,76 @@ def prescribed_folds(nodes, tets, fixed_dofs, fixed_vals) -> np.ndarray:
         return full
     J = det_f(nodes, tets[full], u.reshape(-1, 3))
     return full[~(J > 0)]
+
+
+def infeasible_stars(nodes, tets, fixed_dofs, fixed_vals) -> tuple[np.ndarray, np.ndarray]:
+    """(free nodes, elements) where the prescribed motion alone leaves a free node no unfolded position.
+
+    A free node's elements whose three other nodes are prescribed keep det F > 0 only on one side of
+    the plane through those three deformed nodes: the node must lie in the intersection of those
+    half-spaces. When it is empty, no model can give an unfolded field, whatever it does with the
+    free dofs (the same verdict as ``prescribed_folds``, one node further in). Decided per node by a
+    linear programme (scipy's HiGHS: maximise the distance s to the nearest plane; empty when s <= 0),
+    run only for the nodes that the mean motion of their prescribed neighbours does not already place
+    inside. Returns the infeasible free nodes and all elements of theirs with three prescribed nodes.
+    Measured on pelvis-v1 c01-ladder-x4 (2 mm level, 216k nodes): its draws 0 and 1, which Newton
+    could not carry to full load (3.5 and 5 min spent in a build; draw 0 stops at 0.95 of it), each
+    leave one such node; draw 2, solved, none (its tightest star 0.19 mm inside its planes). Newton
+    therefore refuses such data at once (solver.newton.solve_neo_hookean). Releasing the walls' nodes
+    around them instead, as ``solver.loads.release_prescribed_folds`` does for fully prescribed
+    elements, was tried on draw 0 (14 nodes released): Newton again stopped at 0.95, so the data stay
+    as drawn and the case draws its load again.
+    """
+    from scipy.optimize import linprog
+
+    nodes = np.asarray(nodes, dtype=np.float64)
+    tets = np.asarray(tets, dtype=np.int64)
+    u = np.zeros(nodes.size)
+    fixed = np.zeros(nodes.size, dtype=bool)
+    dofs = np.asarray(fixed_dofs, dtype=np.int64).ravel()
+    u[dofs] = np.broadcast_to(np.asarray(fixed_vals, dtype=np.float64).ravel(), dofs.shape)
+    fixed[dofs] = True
+    full = fixed.reshape(-1, 3).all(axis=1)           # every dof prescribed
+    free = ~fixed.reshape(-1, 3).any(axis=1)          # none prescribed
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    elem = np.flatnonzero((full[tets].sum(axis=1) == 3) & free[tets].any(axis=1))
+    if elem.size == 0:
+        return none
+    T = tets[elem]
+    rows = np.arange(T.shape[0])
+    k = np.argmax(free[T], axis=1)                    # the free node's place in its element
+    y = (nodes + u.reshape(-1, 3))[T]
+    y[rows, k] = 0.0
+
+    def signed6(Y):                                   # 6 x the signed volume of (Y0, Y1, Y2, Y3)
+        return np.einsum("ij,ij->i", Y[:, 1] - Y[:, 0], np.cross(Y[:, 2] - Y[:, 0], Y[:, 3] - Y[:, 0]))
+
+    sign = np.sign(signed6(nodes[T]))                 # the reference orientation of each element
+    h = sign * signed6(y)                             # det F > 0  <=>  g . x + h > 0 (x: the free node's place)
+    g = np.empty((T.shape[0], 3))
+    for c in range(3):
+        yc = y.copy()
+        yc[rows, k, c] = 1.0
+        g[:, c] = sign * signed6(yc) - h
+    node = T[rows, k]
+    pres = (u.reshape(-1, 3)[T] * (~free[T])[..., None]).sum(axis=1) / 3.0   # mean motion of the 3 prescribed
+    cnt = np.maximum(np.bincount(node, minlength=len(nodes)), 1)[:, None]
+    guess = nodes + np.stack([np.bincount(node, pres[:, c], len(nodes)) for c in range(3)], 1) / cnt
+    outside = np.unique(node[np.einsum("ij,ij->i", g, guess[node]) + h <= 0])
+    bad = []
+    order = np.argsort(node, kind="stable")
+    starts = np.searchsorted(node[order], outside)
+    ends = np.searchsorted(node[order], outside, side="right")
+    for n, a, b in zip(outside, starts, ends):
+        G, H = g[order[a:b]], h[order[a:b]]
+        norm = np.linalg.norm(G, axis=1)
+        x0 = guess[n]
+        # max s: G x + H >= s |G|, x within 1 m of its guess, s <= 1 mm (a bounded programme)
+        res = linprog([0.0, 0.0, 0.0, -1.0], A_ub=np.c_[-G, norm[:, None]], b_ub=H,
+                      bounds=[(x0[i] - 1e3, x0[i] + 1e3) for i in range(3)] + [(None, 1.0)], method="highs")
+        if res.status == 0 and -res.fun <= 0.0:  # proven empty (a programme that did not solve proves nothing)
+            bad.append(n)
+    if not bad:
+        return none
+    bad = np.asarray(bad, np.int64)
+    return bad, np.sort(elem[np.isin(node, bad)])

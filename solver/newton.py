@@ -194,15 +194,22 @@ def solve_neo_hookean(model: NeoHookean, fixed_dofs, fixed_vals, u_linear, faces
     Raises NewtonError when a load step below ``settings.min_dt`` still fails, and
     FoldedFieldError at once when the prescribed data alone fold elements whose nodes are all
     prescribed (measured on pelvis-v1 ladder x4, 2 mm mesh: 33k fully prescribed wall elements,
-    min det F -0.12 from the data alone).
+    min det F -0.12 from the data alone) or leave a free node no unfolded place
+    (solver.hyperelastic.infeasible_stars).
     """
-    from solver.hyperelastic import FoldedFieldError, prescribed_folds
+    from solver.hyperelastic import FoldedFieldError, infeasible_stars, prescribed_folds
 
     bad = prescribed_folds(model.nodes, model.tets, fixed_dofs, fixed_vals)
     if bad.size:
         raise FoldedFieldError(
             f"the prescribed displacements alone fold {bad.size} elements whose nodes are all prescribed: no "
             "model can give an unfolded field (a folded field is never written as truth); lower the load")
+    cornered = infeasible_stars(model.nodes, model.tets, fixed_dofs, fixed_vals)[0]
+    if cornered.size:
+        raise FoldedFieldError(
+            f"the prescribed displacements alone leave {cornered.size} free node(s) no place where their elements "
+            "keep det F > 0: no model can give an unfolded field (a folded field is never written as truth); "
+            "lower the load")
     with single_thread_blas():
         return _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, settings or NewtonSettings())
 
@@ -222,8 +229,9 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
         t_new = min(1.0, t + dt)
         u = _predict(hist, t_new, ulin)
         u[prob.fixed] = t_new * prob.g[prob.fixed]
+        ts = time.perf_counter()
         ok, u, rec = _newton_step(prob, amg, u, t_new, s, times, s.rtol if t_new >= 1.0 else s.step_rtol)
-        rec.update(t=t_new, dt=t_new - t)
+        rec.update(t=t_new, dt=t_new - t, time_s=time.perf_counter() - ts)
         if ok:
             hist = [hist[-1], (t_new, u)]
             t = t_new
@@ -231,7 +239,8 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
             dt = min(2.0 * dt, 1.0) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
         else:
             failures += 1
-            failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure", "residuals", "line_search")})
+            failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure", "residuals",
+                                                     "line_search", "cg_iterations", "time_s")})
             log.info("load step to t=%.4f failed (%s); halving", t_new, rec.get("failure"))
             dt = 0.5 * (t_new - t)  # the step tried, which a doubled dt clipped at t = 1 may have made shorter
             if dt < s.min_dt:
@@ -262,7 +271,7 @@ def _predict(hist, t_new, ulin):
 
 def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol: float):
     """Newton iterations at load t from the predictor u; returns (converged, u, record)."""
-    rec = {"newton_iterations": 0, "residuals": [], "line_search": []}
+    rec = {"newton_iterations": 0, "residuals": [], "line_search": [], "cg_iterations": []}
     st = _timed(times, "state", prob.model.state, u)
     if not st.valid:
         rec["failure"] = "predictor folds the mesh"
@@ -283,11 +292,14 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
             return False, u, rec
         A = _timed(times, "tangent", prob.condensed_tangent, st, Kp)
         eta = min(s.eta_max, max(rel, 1e-12))
+        before = amg.iterations
         try:
             du = amg.solve(A, -R[prob.free], max(eta * rn, 0.1 * rtol * scale))[0]
         except ConvergenceError as exc:
+            rec["cg_iterations"].append(amg.iterations - before)
             rec["failure"] = str(exc)
             return False, u, rec
+        rec["cg_iterations"].append(amg.iterations - before)  # a reused hierarchy's failed attempt included
         rec["newton_iterations"] += 1
         alpha = 1.0
         # accept a step that keeps det F > 0 and decreases the residual norm or, for a conservative

@@ -279,3 +279,71 @@ def test_prescribed_data_that_folds_is_refused_before_newton():
     assert fem.min_jacobian(p, t, g).min() <= 0
     with pytest.raises(FoldedFieldError, match="prescribed displacements alone fold"):
         solve_neo_hookean(nh, dofs, g.ravel(), g)
+
+
+def _cube_star():
+    """The 8 corners of [-1, 1]^3 and its centre (node 8), meshed as the 12 tets of the hull's
+    triangles with the centre, each positively oriented."""
+    from scipy.spatial import ConvexHull
+
+    corners = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+    p = np.vstack([corners, np.zeros(3)])
+    t = np.array([[8, *f] for f in ConvexHull(corners).simplices])
+    vol = np.einsum("ij,ij->i", p[t[:, 1]] - p[t[:, 0]], np.cross(p[t[:, 2]] - p[t[:, 0]], p[t[:, 3]] - p[t[:, 0]]))
+    t[vol < 0] = t[vol < 0][:, [0, 2, 1, 3]]
+    return p, t
+
+
+def test_a_free_node_cornered_by_its_prescribed_neighbours_is_found_and_refused():
+    """The cube's corners prescribed, its centre free. Any map of the corners with det > 0 (a rotation,
+    a squash to a tenth, a shear) leaves the centre a place; the point reflection y = -x turns every
+    face plane inside out, and the intersection of the planes' outer sides of a closed convex polytope
+    is empty (its normals span space positively), so no place exists: the centre is reported, with all
+    12 elements, and Newton refuses at once."""
+    from solver.hyperelastic import infeasible_stars
+
+    p, t = _cube_star()
+    corners = np.arange(8)
+    dofs = (3 * corners[:, None] + np.arange(3)).ravel()
+    c, s = np.cos(1.0), np.sin(1.0)
+    maps = {"rotation": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), "squash": np.diag([1.0, 1.0, 0.1]),
+            "shear": np.array([[1.0, 2.5, 0], [0, 1, 0], [0, 0, 1]])}
+    for name, A in maps.items():
+        g = p[corners] @ A.T + [3.0, -2.0, 1.0] - p[corners]
+        nodes, elems = infeasible_stars(p, t, dofs, g.ravel())
+        assert nodes.size == 0 and elems.size == 0, name
+    g = -2.0 * p[corners]
+    nodes, elems = infeasible_stars(p, t, dofs, g.ravel())
+    assert nodes.tolist() == [8] and elems.tolist() == list(range(12))
+    # no element has all four nodes prescribed, so only the new check catches it
+    nh = NeoHookean(p, t, *fem.lame_parameters(30.0, 0.4))
+    with pytest.raises(FoldedFieldError, match="no place where their elements keep det F > 0"):
+        solve_neo_hookean(nh, dofs, g.ravel(), np.zeros_like(p))
+
+
+def test_infeasible_stars_agree_with_a_search_for_a_place():
+    """Random motions of the cube's corners: a node reported cornered has no unfolded place on a dense
+    grid over the deformed corners' box, and a node with such a place on the grid is never reported
+    (both outcomes occur in the sample, so the check can fail either way)."""
+    from solver.hyperelastic import infeasible_stars
+
+    p, t = _cube_star()
+    corners = np.arange(8)
+    dofs = (3 * corners[:, None] + np.arange(3)).ravel()
+    rng = np.random.default_rng(0)
+    axis = np.linspace(0.0, 1.0, 41)
+    outcomes = set()
+    for _ in range(60):
+        g = rng.normal(scale=0.9, size=(8, 3))
+        y = p[corners] + g
+        lo, hi = y.min(axis=0), y.max(axis=0)
+        grid = lo + (hi - lo) * np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 1, 1, 3)
+        Y = np.broadcast_to(np.vstack([y, np.zeros(3)])[t], (grid.shape[0], 12, 4, 3)).copy()
+        Y[:, :, 0] = grid[:, :, 0]                     # node 8, the centre, is each tet's first node
+        e1, e2, e3 = (Y[:, :, i] - Y[:, :, 0] for i in (1, 2, 3))
+        v = np.einsum("pij,pij->pi", e1, np.cross(e2, e3))
+        found = bool((v > 0).all(axis=1).any())
+        cornered = infeasible_stars(p, t, dofs, g.ravel())[0].size > 0
+        assert not (found and cornered)
+        outcomes.add(cornered)
+    assert outcomes == {True, False}
