@@ -22,17 +22,20 @@ from . import distributed as d
 log = logging.getLogger(__name__)
 
 
-def _job(name: str, spec: dict, sc, out_arg: str | None, compare_with=None, known_unsolvable=None) -> dict:
+def _job(name: str, spec: dict, sc, out_arg: str | None, compare_with=None, known=None) -> dict:
     return {"name": name, "spec": spec, "split": sc.split, "suite": sc.suite, "case_id": sc.case_id,
-            "out": out_arg, "compare_with": compare_with, "known_unsolvable": known_unsolvable}
+            "out": out_arg, "compare_with": compare_with, **(known or {})}
 
 
-def _unsolvable_draws(staged: Path) -> list:
-    """The ``unsolvable_draws`` a staged bundle's build recorded: a rebuild need not solve them again."""
+def _known_draws(staged: Path) -> dict:
+    """What a staged bundle's build found about its draws, whatever it was compared with: the
+    ``unsolvable_draws`` and ``out_of_range_draws`` (prostate motion), which a rebuild need not solve again."""
     import h5py
 
     with h5py.File(staged, "r") as f:
-        return list(json.loads(f.attrs["stats"]).get("independence", {}).get("unsolvable_draws") or [])
+        ind = json.loads(f.attrs["stats"]).get("independence", {})
+    return {"known_unsolvable": list(ind.get("unsolvable_draws") or []),
+            "known_out_of_range": list(ind.get("out_of_range_draws") or [])}
 
 
 def _send(app, job: dict):
@@ -98,9 +101,8 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
                     log.info("case %s correlates %.3f with %s: built again against the %d earlier cases",
                              cid, corr[worst], worst, len(order))
                     r["rebuilt_for_independence"].append(cid)
-                    known = _unsolvable_draws(d.staged_path(final))
-                    res = _wait(_send(app, _job(name, spec, sc, out_arg, compare_with=list(order),
-                                                known_unsolvable=known)))
+                    known = _known_draws(d.staged_path(final))
+                    res = _wait(_send(app, _job(name, spec, sc, out_arg, compare_with=list(order), known=known)))
                     if res["status"] == "built":
                         fv = d.truth_of(d.staged_path(final), cid)
                 else:

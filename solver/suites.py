@@ -216,7 +216,8 @@ def _draw_of(entry: str) -> int | None:
     return int(head[1]) if len(head) == 2 and head[0] == "draw" and head[1].isdigit() else None
 
 
-def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_unsolvable=()):
+def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_unsolvable=(),
+                         known_out_of_range=()):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
     its prostate motion is outside its experiment's range (``motion_in_range``), or its drawn data
     fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw its load (at most
@@ -228,14 +229,35 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
     so far; the caller adds this one. ``known_unsolvable``: the ``unsolvable_draws`` entries of an earlier
     attempt at this scene (a rebuild for independence): those draws are not solved again, their entries
     are kept as they were (a draw's solvability does not depend on the cases it is compared with).
+    ``known_out_of_range``: that attempt's ``out_of_range_draws``, [draw, prostate mean mm] pairs: a
+    draw whose motion is out of range ships only when no draw moves in range, so those draws are solved
+    again only then (their correlations, which depend on the cases compared with, read None until so).
     """
     from .hyperelastic import FoldedFieldError
     from .newton import NewtonError
     from .pipeline import simulate
 
     unsolvable = []  # draws whose data no model solves without folding: redrawn like correlated ones
-    best, error, tried, motion = None, None, [], []
+    best, error, tried, motion, out_of_range = None, None, {}, {}, {}
     known = {d: e for e in known_unsolvable if (d := _draw_of(e)) is not None}
+    skipped = {int(d): float(m) for d, m in known_out_of_range}
+
+    def attempt(draw):
+        nonlocal best
+        cand = sc if draw == 0 else redrawn(sc, draw, secret)
+        case = simulate(cand, progress=False).case
+        corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
+        worst = max(corr, key=corr.get) if corr else None
+        top = corr[worst] if worst else float("-inf")
+        moves = motion_in_range(cand, case.stats)
+        tried[draw] = round(top, 4) if worst else None
+        motion[draw] = round(float(case.stats.get("prostate_mean_displacement_mm") or 0.0), 3)
+        if not moves:
+            out_of_range[draw] = motion[draw]
+        if best is None or (not moves, top, draw) < (not best[6], best[0], best[1]):
+            best = (top, draw, case, cand, corr, worst, moves)
+        return top, worst, moves
+
     for draw in range(MAX_REDRAWS + 1):
         if draw in known:
             log.info("case %s (draw %d) is known not to solve (an earlier attempt): drawing its load again",
@@ -243,41 +265,51 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
             unsolvable.append(known[draw])
             error = NewtonError(known[draw], {})
             continue
-        cand = sc if draw == 0 else redrawn(sc, draw, secret)
+        if draw in skipped:
+            log.info("case %s (draw %d) is known to move the prostate %.2f mm, outside %s (an earlier attempt): "
+                     "drawing its load again", sc.case_id, draw, skipped[draw], EXP1_PROSTATE_MM)
+            tried[draw], motion[draw] = None, round(skipped[draw], 3)
+            out_of_range[draw] = motion[draw]
+            continue
         try:
-            case = simulate(cand, progress=False).case
+            top, worst, moves = attempt(draw)
         except (FoldedFieldError, NewtonError) as exc:
             log.info("case %s (draw %d) cannot be solved without folding (%s): drawing its load again",
                      sc.case_id, draw, type(exc).__name__)
             unsolvable.append(f"draw {draw}: {exc}")
             error = exc
             continue
-        corr = {cid: field_correlation(case.forward, case.valid, f, v) for cid, (f, v) in accepted.items()}
-        worst = max(corr, key=corr.get) if corr else None
-        top = corr[worst] if worst else float("-inf")
-        moves = motion_in_range(cand, case.stats)
-        tried.append(round(top, 4) if worst else None)
-        motion.append(round(float(case.stats.get("prostate_mean_displacement_mm") or 0.0), 3))
-        if best is None or (not moves, top) < (not best[6], best[0]):
-            best = (top, draw, case, cand, corr, worst, moves)
         if top <= MAX_CORRELATION and moves:
             break
         if not moves:
             log.info("case %s (draw %d) moves the prostate %.2f mm, outside %s: drawing its load again",
-                     sc.case_id, draw, motion[-1], EXP1_PROSTATE_MM)
+                     sc.case_id, draw, motion[draw], EXP1_PROSTATE_MM)
         else:
             log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
+    if best is None or not best[6]:
+        for k in sorted(d for d in skipped if d <= draw):  # no draw moves in range: one of these may ship
+            log.info("case %s: no draw moves the prostate in range; solving draw %d again", sc.case_id, k)
+            try:
+                attempt(k)
+            except (FoldedFieldError, NewtonError) as exc:
+                log.warning("case %s (draw %d), solved by an earlier attempt, did not solve again: %s",
+                            sc.case_id, k, exc)
+                error = exc
     if best is None:
         raise error
     top, shipped, case, cand, corr, worst, moves = best
     case.stats["independence"] = {"threshold": MAX_CORRELATION, "redraws": draw, "shipped_draw": shipped,
                                   "max_correlation_with": worst, "max_correlation": corr[worst] if worst else None,
-                                  "compared_with": len(corr), "draw_max_correlations": tried,
-                                  "draw_prostate_mean_mm": motion, "unsolvable_draws": unsolvable}
+                                  "compared_with": len(corr),
+                                  "draw_max_correlations": [tried[k] for k in sorted(tried)],
+                                  "draw_prostate_mean_mm": [motion[k] for k in sorted(motion)],
+                                  "unsolvable_draws": unsolvable,
+                                  "out_of_range_draws": [[k, out_of_range[k]] for k in sorted(out_of_range)]}
     if not moves:
         lo, hi = EXP1_PROSTATE_MM
         case.stats.setdefault("warnings", []).append(
-            f"no solvable draw moves the prostate a mean of {lo:g} to {hi:g} mm (draws: {motion} mm); "
+            f"no solvable draw moves the prostate a mean of {lo:g} to {hi:g} mm "
+            f"(draws: {[motion[k] for k in sorted(motion)]} mm); "
             f"draw {shipped} is shipped")
     if worst is not None and top > MAX_CORRELATION:
         case.stats.setdefault("warnings", []).append(
@@ -300,14 +332,14 @@ def _remember(accepted: dict, path: Path) -> None:
 
 
 def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path: Path | None = None,
-              known_unsolvable=()) -> Path:
+              known_unsolvable=(), known_out_of_range=()) -> Path:
     """Simulate ``sc`` (load redrawn while it correlates with ``accepted``) and write its bundle atomically
     to ``path`` (default ``<out_dir>/<suite>/<case_id>.h5``); ``accepted`` gains this case's field.
-    ``known_unsolvable``: as for :func:`simulate_independent`."""
+    ``known_unsolvable``, ``known_out_of_range``: as for :func:`simulate_independent`."""
     from .bundle import write_bundle
     from .pipeline import bundle_path
 
-    case, sc = simulate_independent(sc, secret, accepted, known_unsolvable)
+    case, sc = simulate_independent(sc, secret, accepted, known_unsolvable, known_out_of_range)
     accepted[sc.case_id] = (case.forward, case.valid)
     if sc.visibility == "hidden":
         case.suite_secret = secret

@@ -270,20 +270,24 @@ def test_local_pool_starts_a_rebuild_before_the_cases_waiting():
 
 
 def test_a_rebuild_is_told_the_draws_its_first_attempt_could_not_solve(tmp_path):
-    """The coordinator reads a staged bundle's ``stats.independence.unsolvable_draws`` (the root ``stats``
-    attribute, as written by solver.bundle) into the rebuild's job; none recorded reads as an empty list."""
+    """The coordinator reads a staged bundle's ``stats.independence.unsolvable_draws`` and
+    ``out_of_range_draws`` (the root ``stats`` attribute, as written by solver.bundle) into the rebuild's
+    job, through JSON as a broker carries it; none recorded reads as empty lists."""
     import h5py
 
-    from solver.build_coordinator import _job, _unsolvable_draws
+    from solver.build_coordinator import _job, _known_draws
 
     staged = tmp_path / "case.h5.staged"
     entries = ["draw 0: Newton did not converge: reached load 0.97 of 1", "draw 2: the prescribed ..."]
+    far = [[1, 3.51], [3, 12.4]]
     with h5py.File(staged, "w") as f:
-        f.attrs["stats"] = json.dumps({"independence": {"unsolvable_draws": entries, "redraws": 3}})
-    assert _unsolvable_draws(staged) == entries
+        f.attrs["stats"] = json.dumps({"independence": {"unsolvable_draws": entries, "redraws": 3,
+                                                        "out_of_range_draws": far}})
+    known = _known_draws(staged)
+    assert known == {"known_unsolvable": entries, "known_out_of_range": far}
     with h5py.File(staged, "w") as f:
         f.attrs["stats"] = json.dumps({"dof": 3})
-    assert _unsolvable_draws(staged) == []
+    assert _known_draws(staged) == {"known_unsolvable": [], "known_out_of_range": []}
     sc = suites.split_scenes("pelvis-quick", "train")[0]
-    job = _job("pelvis-quick", {}, sc, None, compare_with=[], known_unsolvable=entries)
-    assert job["known_unsolvable"] == entries and job["compare_with"] == []
+    job = json.loads(json.dumps(_job("pelvis-quick", {}, sc, None, compare_with=[], known=known)))
+    assert job["known_unsolvable"] == entries and job["known_out_of_range"] == far and job["compare_with"] == []

@@ -176,6 +176,57 @@ def test_a_rebuild_does_not_solve_the_draws_known_not_to(monkeypatch):
     assert suites._draw_of("draw 12: x") == 12 and suites._draw_of("no draw here") is None
 
 
+def test_a_rebuild_does_not_solve_again_the_draws_known_to_move_out_of_range(monkeypatch):
+    """Experiment 1's draws that moved the prostate out of range in the first attempt are not solved again
+    in a rebuild for independence while another draw may move in range; when none does, they are solved
+    after all, and the rebuild ships what a rebuild without that knowledge ships."""
+    from types import SimpleNamespace
+
+    from solver import pipeline
+
+    rng = np.random.default_rng(11)
+    base, valid = rng.standard_normal((6, 5, 4, 3)), np.ones((6, 5, 4), bool)
+    noise = rng.standard_normal((suites.MAX_REDRAWS + 1, 6, 5, 4, 3))
+    corr = [0.5, 0.2, 0.6, 0.3, 0.4]
+    solved = []
+
+    def fake_with(motions):
+        def fake(scene, progress=False):
+            k = scene.tags["draw"]
+            solved.append(k)
+            c = corr[k]
+            field = c * base + np.sqrt(1 - c * c) * noise[k]
+            return SimpleNamespace(case=SimpleNamespace(forward=field, valid=valid,
+                                                        stats={"prostate_mean_displacement_mm": motions[k]}))
+        return fake
+
+    sc = suites.split_scenes("pelvis-quick", "train")[0]
+    assert sc.load.kind == "match"
+    monkeypatch.setattr(pipeline, "simulate", fake_with([3.0, 12.5, 6.0, 7.0, 8.0]))
+    first, _ = suites.simulate_independent(sc, None, {})
+    ind = first.stats["independence"]
+    assert solved == [0, 1, 2] and ind["shipped_draw"] == 2 and ind["out_of_range_draws"] == [[0, 3.0], [1, 12.5]]
+    solved.clear()
+    again, used = suites.simulate_independent(sc, None, {"earlier": (base, valid)},
+                                              known_out_of_range=ind["out_of_range_draws"])
+    ind2 = again.stats["independence"]
+    assert solved == [2] and used.tags["draw"] == 2 and ind2["out_of_range_draws"] == ind["out_of_range_draws"]
+    assert ind2["draw_prostate_mean_mm"] == [3.0, 12.5, 6.0] and ind2["draw_max_correlations"][:2] == [None, None]
+    # no draw in range: the known ones are solved after all, and the least correlated of all ships
+    monkeypatch.setattr(pipeline, "simulate", fake_with([3.0, 4.0, 2.0, 4.5, 1.0]))
+    solved.clear()
+    first, _ = suites.simulate_independent(sc, None, {})
+    known = first.stats["independence"]["out_of_range_draws"]
+    assert [k for k, _ in known] == [0, 1, 2, 3, 4]
+    plain, used_plain = suites.simulate_independent(sc, None, {"earlier": (base, valid)})
+    solved.clear()
+    again, used = suites.simulate_independent(sc, None, {"earlier": (base, valid)}, known_out_of_range=known)
+    assert solved == [0, 1, 2, 3, 4] and used.tags["draw"] == used_plain.tags["draw"] == 1
+    for key in ("shipped_draw", "draw_max_correlations", "draw_prostate_mean_mm", "out_of_range_draws"):
+        assert again.stats["independence"][key] == plain.stats["independence"][key], key
+    assert again.stats["warnings"] == plain.stats["warnings"]
+
+
 def test_only_experiment_1_has_a_motion_range():
     exp1, exp2 = suites.split_scenes("pelvis-quick", "train")[:2]
     assert exp1.load.kind == "match" and exp2.load.kind == "pressure"
