@@ -27,15 +27,22 @@ def _job(name: str, spec: dict, sc, out_arg: str | None, compare_with=None, know
             "out": out_arg, "compare_with": compare_with, **(known or {})}
 
 
-def _known_draws(staged: Path) -> dict:
+def _known_draws(staged: Path, correlation: float | None = None, with_case: str | None = None) -> dict:
     """What a staged bundle's build found about its draws, whatever it was compared with: the
-    ``unsolvable_draws`` and ``out_of_range_draws`` (prostate motion), which a rebuild need not solve again."""
+    ``unsolvable_draws`` and ``out_of_range_draws`` (prostate motion), which a rebuild need not solve again;
+    with ``with_case``, also its shipped draw as ``known_correlated`` (it correlates ``correlation`` with
+    that earlier case, the reason for the rebuild, so the rebuild need not solve it again either)."""
     import h5py
 
     with h5py.File(staged, "r") as f:
-        ind = json.loads(f.attrs["stats"]).get("independence", {})
-    return {"known_unsolvable": list(ind.get("unsolvable_draws") or []),
-            "known_out_of_range": list(ind.get("out_of_range_draws") or [])}
+        stats = json.loads(f.attrs["stats"])
+    ind = stats.get("independence", {})
+    known = {"known_unsolvable": list(ind.get("unsolvable_draws") or []),
+             "known_out_of_range": list(ind.get("out_of_range_draws") or [])}
+    if with_case is not None and ind.get("shipped_draw") is not None:
+        known["known_correlated"] = [[int(ind["shipped_draw"]), round(float(correlation), 4), with_case,
+                                      stats.get("prostate_mean_displacement_mm")]]
+    return known
 
 
 def _send(app, job: dict):
@@ -101,7 +108,7 @@ def _collect(app, name, spec, scenes, pending, skipped, out, out_arg, progress) 
                     log.info("case %s correlates %.3f with %s: built again against the %d earlier cases",
                              cid, corr[worst], worst, len(order))
                     r["rebuilt_for_independence"].append(cid)
-                    known = _known_draws(d.staged_path(final))
+                    known = _known_draws(d.staged_path(final), corr[worst], worst)
                     res = _wait(_send(app, _job(name, spec, sc, out_arg, compare_with=list(order), known=known)))
                     if res["status"] == "built":
                         fv = d.truth_of(d.staged_path(final), cid)

@@ -166,7 +166,8 @@ def build_case_job(job: dict) -> dict:
     try:
         path = suites.build_one(sc, out_dir, secret, accepted, path=staged_path(bundle_path(out_dir, sc)),
                                 known_unsolvable=job.get("known_unsolvable") or (),
-                                known_out_of_range=job.get("known_out_of_range") or ())
+                                known_out_of_range=job.get("known_out_of_range") or (),
+                                known_correlated=job.get("known_correlated") or ())
     except (FoldedFieldError, NewtonError) as exc:
         status = "beyond_model" if suites.is_upper_ladder_rung(sc) else "failed"
         log.warning("case %s: %s (%s)", cid, status, type(exc).__name__)

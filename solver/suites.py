@@ -217,7 +217,7 @@ def _draw_of(entry: str) -> int | None:
 
 
 def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_unsolvable=(),
-                         known_out_of_range=()):
+                         known_out_of_range=(), known_correlated=()):
     """Simulate ``sc``; while its field correlates above ``MAX_CORRELATION`` with an accepted case's,
     its prostate motion is outside its experiment's range (``motion_in_range``), or its drawn data
     fold elements that no model can unfold (FoldedFieldError, NewtonError), redraw its load (at most
@@ -232,6 +232,11 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
     ``known_out_of_range``: that attempt's ``out_of_range_draws``, [draw, prostate mean mm] pairs: a
     draw whose motion is out of range ships only when no draw moves in range, so those draws are solved
     again only then (their correlations, which depend on the cases compared with, read None until so).
+    ``known_correlated``: [draw, correlation, case id, prostate mean mm] of the draw that attempt shipped
+    and the coordinator found correlated above ``MAX_CORRELATION`` with an earlier case (the reason for
+    the rebuild; ``accepted`` holds that case): its field is the same in the rebuild, so it cannot meet
+    the rule and is not solved again unless no draw meets both rules (then it is, and the rebuild ships
+    what a rebuild without that knowledge ships). Listed in ``stats.independence.known_correlated_draws``.
     """
     from .hyperelastic import FoldedFieldError
     from .newton import NewtonError
@@ -241,6 +246,7 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
     best, error, tried, motion, out_of_range = None, None, {}, {}, {}
     known = {d: e for e in known_unsolvable if (d := _draw_of(e)) is not None}
     skipped = {int(d): float(m) for d, m in known_out_of_range}
+    correlated = {int(e[0]): (float(e[1]), str(e[2]), e[3] if len(e) > 3 else None) for e in known_correlated}
 
     def attempt(draw):
         nonlocal best
@@ -271,6 +277,14 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
             tried[draw], motion[draw] = None, round(skipped[draw], 3)
             out_of_range[draw] = motion[draw]
             continue
+        if draw in correlated:
+            c, with_case, mm = correlated[draw]
+            log.info("case %s (draw %d) is known to correlate %.3f with %s (an earlier attempt): drawing its load "
+                     "again", sc.case_id, draw, c, with_case)
+            tried[draw] = None
+            if mm is not None:
+                motion[draw] = round(float(mm), 3)
+            continue
         try:
             top, worst, moves = attempt(draw)
         except (FoldedFieldError, NewtonError) as exc:
@@ -286,15 +300,21 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
                      sc.case_id, draw, motion[draw], EXP1_PROSTATE_MM)
         else:
             log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
-    if best is None or not best[6]:
-        for k in sorted(d for d in skipped if d <= draw):  # no draw moves in range: one of these may ship
-            log.info("case %s: no draw moves the prostate in range; solving draw %d again", sc.case_id, k)
+    def solve_again(draws, why):  # draws an earlier attempt solved, which may ship after all
+        nonlocal error
+        for k in draws:
+            log.info("case %s: %s; solving draw %d again", sc.case_id, why, k)
             try:
                 attempt(k)
             except (FoldedFieldError, NewtonError) as exc:
                 log.warning("case %s (draw %d), solved by an earlier attempt, did not solve again: %s",
                             sc.case_id, k, exc)
                 error = exc
+
+    if best is None or not best[6]:
+        solve_again(sorted(d for d in skipped if d <= draw), "no draw moves the prostate in range")
+    if best is None or not best[6] or best[0] > MAX_CORRELATION:
+        solve_again(sorted(d for d in correlated if d <= draw and d not in skipped), "no draw meets both rules")
     if best is None:
         raise error
     top, shipped, case, cand, corr, worst, moves = best
@@ -304,7 +324,8 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
                                   "draw_max_correlations": [tried[k] for k in sorted(tried)],
                                   "draw_prostate_mean_mm": [motion[k] for k in sorted(motion)],
                                   "unsolvable_draws": unsolvable,
-                                  "out_of_range_draws": [[k, out_of_range[k]] for k in sorted(out_of_range)]}
+                                  "out_of_range_draws": [[k, out_of_range[k]] for k in sorted(out_of_range)],
+                                  "known_correlated_draws": [[k, *correlated[k][:2]] for k in sorted(correlated)]}
     if not moves:
         lo, hi = EXP1_PROSTATE_MM
         case.stats.setdefault("warnings", []).append(
@@ -332,14 +353,14 @@ def _remember(accepted: dict, path: Path) -> None:
 
 
 def build_one(sc: Scene, out_dir: Path, secret: str | None, accepted: dict, path: Path | None = None,
-              known_unsolvable=(), known_out_of_range=()) -> Path:
+              known_unsolvable=(), known_out_of_range=(), known_correlated=()) -> Path:
     """Simulate ``sc`` (load redrawn while it correlates with ``accepted``) and write its bundle atomically
     to ``path`` (default ``<out_dir>/<suite>/<case_id>.h5``); ``accepted`` gains this case's field.
-    ``known_unsolvable``, ``known_out_of_range``: as for :func:`simulate_independent`."""
+    ``known_unsolvable``, ``known_out_of_range``, ``known_correlated``: as for :func:`simulate_independent`."""
     from .bundle import write_bundle
     from .pipeline import bundle_path
 
-    case, sc = simulate_independent(sc, secret, accepted, known_unsolvable, known_out_of_range)
+    case, sc = simulate_independent(sc, secret, accepted, known_unsolvable, known_out_of_range, known_correlated)
     accepted[sc.case_id] = (case.forward, case.valid)
     if sc.visibility == "hidden":
         case.suite_secret = secret

@@ -291,3 +291,10 @@ def test_a_rebuild_is_told_the_draws_its_first_attempt_could_not_solve(tmp_path)
     sc = suites.split_scenes("pelvis-quick", "train")[0]
     job = json.loads(json.dumps(_job("pelvis-quick", {}, sc, None, compare_with=[], known=known)))
     assert job["known_unsolvable"] == entries and job["known_out_of_range"] == far and job["compare_with"] == []
+    # the draw it shipped, found correlated by the coordinator, travels too
+    with h5py.File(staged, "w") as f:
+        f.attrs["stats"] = json.dumps({"prostate_mean_displacement_mm": 6.25,
+                                       "independence": {"unsolvable_draws": entries, "shipped_draw": 1}})
+    known = _known_draws(staged, np.float64(0.93124), "pelvis-quick-c01-exp1")
+    job = json.loads(json.dumps(_job("pelvis-quick", {}, sc, None, compare_with=[], known=known)))
+    assert job["known_correlated"] == [[1, 0.9312, "pelvis-quick-c01-exp1", 6.25]]

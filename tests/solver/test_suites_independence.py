@@ -227,6 +227,55 @@ def test_a_rebuild_does_not_solve_again_the_draws_known_to_move_out_of_range(mon
     assert again.stats["warnings"] == plain.stats["warnings"]
 
 
+def test_a_rebuild_does_not_solve_again_the_draw_found_correlated(monkeypatch):
+    """The draw a first attempt shipped, which the coordinator found correlated with an earlier case, is not
+    solved again in the rebuild while another draw may meet both rules; when none does, it is solved after
+    all, and the rebuild ships what a rebuild without that knowledge ships."""
+    from types import SimpleNamespace
+
+    from solver import pipeline
+
+    rng = np.random.default_rng(12)
+    base, valid = rng.standard_normal((12, 10, 8, 3)), np.ones((12, 10, 8), bool)
+    noise = rng.standard_normal((suites.MAX_REDRAWS + 1, 12, 10, 8, 3))
+    solved = []
+
+    def fake_with(corr):
+        def fake(scene, progress=False):
+            k = scene.tags["draw"]
+            solved.append(k)
+            field = corr[k] * base + np.sqrt(1 - corr[k] ** 2) * noise[k]
+            return SimpleNamespace(case=SimpleNamespace(forward=field, valid=valid,
+                                                        stats={"prostate_mean_displacement_mm": 6.0 + k}))
+        return fake
+
+    sc = suites.split_scenes("pelvis-quick", "train")[0]
+    earlier = {"earlier": (base, valid)}
+    for corr, ships in (([0.97, 0.2, 0.6, 0.3, 0.4], 1), ([0.92, 0.99, 0.96, 0.98, 0.995], 0)):
+        monkeypatch.setattr(pipeline, "simulate", fake_with(corr))
+        solved.clear()
+        first, _ = suites.simulate_independent(sc, None, {})       # compared with nothing: draw 0 ships
+        assert solved == [0] and first.stats["independence"]["shipped_draw"] == 0
+        c0 = suites.field_correlation(first.forward, first.valid, base, valid)
+        assert c0 > suites.MAX_CORRELATION                            # the coordinator's reason to rebuild
+        plain, used_plain = suites.simulate_independent(sc, None, dict(earlier))
+        solved.clear()
+        again, used = suites.simulate_independent(sc, None, dict(earlier),
+                                                  known_correlated=[[0, round(c0, 4), "earlier", 6.0]])
+        assert used.tags["draw"] == used_plain.tags["draw"] == ships
+        assert solved == ([1] if ships == 1 else [1, 2, 3, 4, 0])
+        ind, ind_plain = again.stats["independence"], plain.stats["independence"]
+        assert ind["known_correlated_draws"] == [[0, round(c0, 4), "earlier"]]
+        assert ind["draw_prostate_mean_mm"] == ind_plain["draw_prostate_mean_mm"]
+        assert ind["shipped_draw"] == ind_plain["shipped_draw"] == ships
+        assert ind["max_correlation"] == ind_plain["max_correlation"]
+        if ships == 0:  # nothing met the rule: every draw solved, the same figures and warning as a plain rebuild
+            assert ind["draw_max_correlations"] == ind_plain["draw_max_correlations"]
+            assert again.stats["warnings"] == plain.stats["warnings"]
+        else:
+            assert ind["draw_max_correlations"][0] is None
+
+
 def test_only_experiment_1_has_a_motion_range():
     exp1, exp2 = suites.split_scenes("pelvis-quick", "train")[:2]
     assert exp1.load.kind == "match" and exp2.load.kind == "pressure"
