@@ -246,7 +246,7 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
     best, error, tried, motion, out_of_range = None, None, {}, {}, {}
     known = {d: e for e in known_unsolvable if (d := _draw_of(e)) is not None}
     skipped = {int(d): float(m) for d, m in known_out_of_range}
-    correlated = {int(e[0]): (float(e[1]), str(e[2]), e[3] if len(e) > 3 else None) for e in known_correlated}
+    correlated = {int(d): (float(c), str(w), mm) for d, c, w, mm in known_correlated}
 
     def attempt(draw):
         nonlocal best
@@ -300,6 +300,7 @@ def simulate_independent(sc: Scene, secret: str | None, accepted: dict, known_un
                      sc.case_id, draw, motion[draw], EXP1_PROSTATE_MM)
         else:
             log.info("case %s (draw %d) correlates %.3f with %s: drawing its load again", sc.case_id, draw, top, worst)
+
     def solve_again(draws, why):  # draws an earlier attempt solved, which may ship after all
         nonlocal error
         for k in draws:
