@@ -2,6 +2,8 @@
 the hierarchy (node-blocked when whole nodes are free) and one multigrid cycle as a preconditioner."""
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -72,28 +74,49 @@ def multigrid_cycle(ml, kind: str = "V"):
     return LinearOperator((n, n), matvec=apply, dtype=np.float64)
 
 
+# pyamg estimates spectral radii (for the prolongation smoother's weight) from numpy's global random
+# generator, so two setups of one matrix differ and so do CG's iterates ("for precise reproducibility,
+# set numpy.random.seed", pyamg.aggregation.smooth). A neo-Hookean pressure case is sensitive to that:
+# pelvis-quick c00-exp2 load draw 2, solved twice with the same settings, took 14 and 26 Newton
+# iterations and reached two equilibria up to 3.2 mm apart (the second 6.7 mJ higher in energy). Each
+# setup draws from this seed, and the caller's global generator is left as it was.
+AMG_SEED = 20081  # any fixed value
+
+
+@contextmanager
+def _seeded_global_random(seed: int):
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def amg_hierarchy(A, B, settings, blocked: bool):
     """pyamg smoothed-aggregation hierarchy of the condensed SPD matrix A with near-null space B
     (settings: a linsolve.SolverSettings; not imported here, so the two modules form no cycle).
 
     When whole nodes are free (``blocked``), the free dofs keep the 3x3 node blocks: the setup then
     aggregates nodes (BSR input), which is faster, and the fine-level smoother still runs on
-    the CSR matrix (pointwise Gauss-Seidel, faster than pyamg's BSR kernels).
+    the CSR matrix (pointwise Gauss-Seidel, faster than pyamg's BSR kernels). The same A gives the
+    same hierarchy every time (``AMG_SEED``).
     """
     import pyamg
 
     A_setup = sp.bsr_matrix(A, blocksize=(3, 3)) if blocked else A
-    ml = pyamg.smoothed_aggregation_solver(
-        A_setup, B=B, strength=_to_tuple(settings.strength), aggregate=_to_tuple(settings.aggregate),
-        smooth=_to_tuple(settings.smooth), presmoother=_to_tuple(settings.presmoother),
-        postsmoother=_to_tuple(settings.postsmoother), max_levels=settings.max_levels,
-        improve_candidates=_to_candidates(settings.improve_candidates),
-        max_coarse=settings.max_coarse, coarse_solver=settings.coarse_solver)
-    if blocked:
-        from pyamg.relaxation.smoothing import change_smoothers
+    with _seeded_global_random(AMG_SEED):
+        ml = pyamg.smoothed_aggregation_solver(
+            A_setup, B=B, strength=_to_tuple(settings.strength), aggregate=_to_tuple(settings.aggregate),
+            smooth=_to_tuple(settings.smooth), presmoother=_to_tuple(settings.presmoother),
+            postsmoother=_to_tuple(settings.postsmoother), max_levels=settings.max_levels,
+            improve_candidates=_to_candidates(settings.improve_candidates),
+            max_coarse=settings.max_coarse, coarse_solver=settings.coarse_solver)
+        if blocked:
+            from pyamg.relaxation.smoothing import change_smoothers
 
-        ml.levels[0].A = A
-        change_smoothers(ml, _to_tuple(settings.presmoother), _to_tuple(settings.postsmoother))
+            ml.levels[0].A = A
+            change_smoothers(ml, _to_tuple(settings.presmoother), _to_tuple(settings.postsmoother))
     return ml
 
 

@@ -46,3 +46,42 @@ def test_condense_lifts_dirichlet_values_and_iterate_meets_the_true_residual():
     assert np.linalg.norm(cs.b - cs.A @ x) <= 1e-12 * np.linalg.norm(cs.b)
     np.testing.assert_allclose(x, np.linspace(1.0, 3.0, n)[1:-1], rtol=1e-9)
     assert 0 < iters <= n
+
+
+def test_an_amg_setup_is_reproducible_and_leaves_the_global_generator_alone():
+    """pyamg draws its spectral-radius estimates from numpy's global generator: without a fixed seed
+    two setups of one matrix give different prolongators (and a Newton solve a different path)."""
+    import pyamg
+
+    from solver import fem
+    from solver.amg import amg_hierarchy, node_blocked, rigid_body_modes
+    from solver.linsolve import SolverSettings
+    from tests.factories import jittered_box
+
+    p, t = jittered_box(n=8)
+    K = fem.assemble_elasticity(p, t, *fem.lame_parameters(10.0, 0.4))
+    free = np.flatnonzero(np.repeat(p[:, 2] > 1e-9, 3))      # the bottom face fixed
+    A = K[free][:, free].tocsr()
+    B = rigid_body_modes(p)[free]
+    s = SolverSettings(max_coarse=50)
+
+    def prolongators(ml):
+        return [lvl.P.toarray() for lvl in ml.levels[:-1]]
+
+    unseeded = []
+    for seed in (1, 2):
+        np.random.seed(seed)
+        unseeded.append(prolongators(pyamg.smoothed_aggregation_solver(
+            sp.bsr_matrix(A, blocksize=(3, 3)), B=B, improve_candidates=None, max_coarse=50)))
+    assert len(unseeded[0]) >= 1 and not np.array_equal(unseeded[0][0], unseeded[1][0])  # the randomness is real
+
+    np.random.seed(5)
+    want = np.random.rand(3)
+    np.random.seed(5)
+    ml1 = amg_hierarchy(A, B, s, node_blocked(free))
+    assert np.array_equal(np.random.rand(3), want)          # the caller's draws are as without the setup
+    np.random.seed(6)
+    ml2 = amg_hierarchy(A, B, s, node_blocked(free))
+    assert all(np.array_equal(a, b) for a, b in zip(prolongators(ml1), prolongators(ml2), strict=True))
+    b = np.random.default_rng(0).standard_normal(A.shape[0])
+    assert np.array_equal(multigrid_cycle(ml1, "W") @ b, multigrid_cycle(ml2, "W") @ b)
