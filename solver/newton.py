@@ -8,8 +8,12 @@ correction solves the condensed tangent by CG preconditioned with pyamg smoothed
 ``rebuild_growth`` times the iterations it needed right after a setup. A backtracking line
 search keeps det F > 0 and decreases the residual or, for a conservative load (Dirichlet data, a
 dead load, a uniform follower pressure on a closed cavity, whose potential is -p V), satisfies Armijo
-on the total energy. Load steps grow after quick convergence and halve on failure or when a step
-stalls; a pressure load starts at half the load; below ``min_dt`` a NewtonError is raised.
+on the total energy. Load steps grow after quick convergence (up to ``max_dt``) and halve on
+failure, when a step stalls (its residual still above half its first after 3 iterations) or is
+stuck (3 line searches in a row of tiny steps, the residual flat); a step that reaches
+``max_iterations`` goes on while each iteration is a full step halving the residual. A pressure
+load starts at half the load; below ``min_dt`` a NewtonError is raised. The AMG setups are seeded
+(solver.amg), so one problem takes one path: near a collapse the problem has several equilibria.
 """
 from __future__ import annotations
 
@@ -39,11 +43,21 @@ class NewtonSettings(BaseModel):
     # iterations and did not converge in 12; the steps that converged were below 0.11 by then
     stall_iterations: int = 3
     stall_ratio: float = 0.5
+    # a step whose last stuck_iterations line searches all took alpha <= stuck_alpha while the residual
+    # fell by less than 10 % over them is given up (halved) at once: on a pelvis-v1 pressure draw a full
+    # step sat at 1.42e-2 for 6 iterations with alpha 1/256 to 1/512, and at 18 when allowed 20
+    stuck_iterations: int = 3
+    stuck_alpha: float = 1.0 / 64
+    # from max_iterations on, a step goes on (up to extra_iterations more) while each iteration is a full
+    # Newton step that at least halves the residual: on that draw a full step ended at 2.85e-4, still
+    # falling, and converged 2 iterations later when allowed 20
+    extra_iterations: int = 6
     first_dt: float = 1.0
     # a follower pressure starts at half the load: on pelvis-quick c00/c02 exp2 the full first step made
     # no progress in 3 to 4 damped iterations (c00: none in 12)
     first_dt_pressure: float = 0.5
     min_dt: float = 1.0 / 64
+    max_dt: float = 1.0        # load steps grow up to this (1: unbounded)
     max_steps: int = 64
     line_search_halvings: int = 10
     reuse_amg: bool = True
@@ -221,7 +235,7 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
     ulin = np.asarray(u_linear, dtype=np.float64).ravel()
     hist = [(0.0, np.zeros(model.n_dof))]
     t, steps, failures, failed = 0.0, [], 0, []
-    dt = min(s.first_dt if faces is None else s.first_dt_pressure, 1.0)
+    dt = min(s.first_dt if faces is None else s.first_dt_pressure, s.max_dt, 1.0)
     times = {"state": 0.0, "residual": 0.0, "tangent": 0.0}
     while t < 1.0 - 1e-12:
         if len(steps) + failures >= s.max_steps:
@@ -236,7 +250,7 @@ def _solve(model, fixed_dofs, fixed_vals, u_linear, faces, pressure, s: NewtonSe
             hist = [hist[-1], (t_new, u)]
             t = t_new
             steps.append(rec)
-            dt = min(2.0 * dt, 1.0) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
+            dt = min(2.0 * dt, s.max_dt) if rec["newton_iterations"] <= 4 else (0.5 * dt if rec["newton_iterations"] >= 8 else dt)
         else:
             failures += 1
             failed.append({k: rec.get(k) for k in ("t", "dt", "newton_iterations", "failure", "residuals",
@@ -277,18 +291,23 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
         rec["failure"] = "predictor folds the mesh"
         return False, u, rec
     R, scale, Kp = _timed(times, "residual", prob.residual, u, t, st)
-    for it in range(s.max_iterations + 1):
+    cap = s.max_iterations + s.extra_iterations
+    for it in range(cap + 1):
         rn = float(np.linalg.norm(R[prob.free]))
         rel = rn / scale if scale > 0 else rn
         rec["residuals"].append(rel)
         if rn <= rtol * scale or rn == 0.0:
             rec["relative_residual"] = rel
             return True, u, rec
-        if it == s.max_iterations:
+        if it == cap or (it >= s.max_iterations and not converging(rec["residuals"], rec["line_search"])):
             break
         if it == s.stall_iterations and rel > s.stall_ratio * rec["residuals"][0]:
             rec["failure"] = (f"stalled: residual {rel:.2e} after {it} iterations, above {s.stall_ratio:g} x the "
                               f"first ({rec['residuals'][0]:.2e})")
+            return False, u, rec
+        if stuck(rec["residuals"], rec["line_search"], s.stuck_iterations, s.stuck_alpha):
+            rec["failure"] = (f"stuck: residual {rel:.2e}, down less than 10 % over {s.stuck_iterations} line "
+                              f"searches of step <= {s.stuck_alpha:.3g}")
             return False, u, rec
         A = _timed(times, "tangent", prob.condensed_tangent, st, Kp)
         eta = min(s.eta_max, max(rel, 1e-12))
@@ -325,8 +344,21 @@ def _newton_step(prob: _Problem, amg: _Amg, u, t, s: NewtonSettings, times, rtol
             return False, u, rec
         rec["line_search"].append(alpha)
         u, st, R, scale, Kp = ut, stt, Rt, sct, Kpt
-    rec["failure"] = f"no convergence in {s.max_iterations} iterations"
+    rec["failure"] = f"no convergence in {rec['newton_iterations']} iterations"
     return False, u, rec
+
+
+def stuck(residuals, alphas, n: int, alpha_max: float) -> bool:
+    """The last ``n`` line searches all took a step <= ``alpha_max`` and the residual fell by less than
+    10 % over them (``residuals`` has one entry more than ``alphas``, the current one last)."""
+    if n <= 0 or len(alphas) < n:
+        return False
+    return max(alphas[-n:]) <= alpha_max and residuals[-1] > 0.9 * residuals[-1 - n]
+
+
+def converging(residuals, alphas) -> bool:
+    """The last Newton iteration was a full step (alpha 1) that at least halved the residual."""
+    return bool(alphas) and alphas[-1] >= 1.0 and residuals[-1] <= 0.5 * residuals[-2]
 
 
 def _timed(times, key, fn, *args):

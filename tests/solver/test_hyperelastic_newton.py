@@ -5,7 +5,7 @@ import pytest
 from solver import fem
 from solver.hyperelastic import FoldedFieldError, NeoHookean
 from solver.modelswitch import DETF_THRESHOLD, STRAIN_THRESHOLD, model_decision
-from solver.newton import NewtonError, NewtonSettings, solve_neo_hookean
+from solver.newton import NewtonError, NewtonSettings, converging, solve_neo_hookean, stuck
 
 from tests.factories import box_surface, jittered_box
 
@@ -109,7 +109,7 @@ def test_condensed_tangent_with_a_follower_load_is_k_plus_kp_restricted_to_the_f
 def test_newton_failure_raises_with_report(twisted):
     p, t, lam, mu, dofs, vals, u_lin = twisted
     nh = NeoHookean(p, t, lam, mu)
-    s = NewtonSettings(max_iterations=1, min_dt=0.25, rtol=1e-12, step_rtol=1e-12)
+    s = NewtonSettings(max_iterations=1, extra_iterations=0, min_dt=0.25, rtol=1e-12, step_rtol=1e-12)
     with pytest.raises(NewtonError, match="did not converge") as exc:
         solve_neo_hookean(nh, dofs, vals, u_lin, settings=s)
     assert exc.value.info["reached_t"] < 1.0 and exc.value.info["failed_steps"] >= 1
@@ -120,11 +120,64 @@ def test_a_failed_step_is_never_tried_again_unchanged(twisted):
     the step tried (0.5 -> 0.25), not the doubled dt, which would retry t = 1 from t = 0.5 again."""
     p, t, lam, mu, dofs, vals, u_lin = twisted
     nh = NeoHookean(p, t, lam, mu)
-    u, info = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4))
+    u, info = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4,
+                                                                                  extra_iterations=0))
     tried = [(round(f["t"], 12), round(f["dt"], 12)) for f in info["failed"]]
     assert tried == [(1.0, 0.5)], info["failed"]                 # the clipped step t 0.5 -> 1 failed once
     assert [round(r["t"], 12) for r in info["steps"]] == [0.5, 0.75, 1.0]
     assert info["failed"][0]["residuals"] and info["failed"][0]["failure"].startswith("no convergence")
+
+
+def test_a_step_still_converging_at_the_cap_goes_on_instead_of_failing(twisted):
+    """With a cap of 4, the step t 0.5 -> 1 is at 1.6e-2 after 4 full steps that each cut the residual at
+    least in half; it goes on and converges (7 iterations) instead of failing and taking two smaller
+    steps (4 + 3 + 4 iterations), to the same field."""
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    u_old, old = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4,
+                                                                                  extra_iterations=0))
+    u_new, new = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4))
+    assert [f["failure"] for f in old["failed"]] == ["no convergence in 4 iterations"]
+    assert new["failed"] == [] and [round(r["t"], 12) for r in new["steps"]] == [0.5, 1.0]
+    last = new["steps"][-1]
+    assert last["newton_iterations"] > 4 and all(a == 1.0 for a in last["line_search"])
+    assert new["newton_iterations"] < old["newton_iterations"]
+    scale = np.abs(u_old).max()
+    np.testing.assert_allclose(u_new, u_old, atol=1e-7 * scale)
+    # the cap still holds: 4 + 1 allowed, and the step fails at 5 (then is halved)
+    _, capped = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(first_dt=0.5, max_iterations=4,
+                                                                                 extra_iterations=1))
+    assert capped["failed"][0]["failure"] == "no convergence in 5 iterations"
+
+
+def test_max_dt_bounds_the_load_steps_and_the_path_reaches_the_same_equilibrium(twisted):
+    """Load steps of at most 1/8 (a quasi-static path) end where the default path ends."""
+    p, t, lam, mu, dofs, vals, u_lin = twisted
+    nh = NeoHookean(p, t, lam, mu)
+    u_def, _ = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(rtol=1e-11))
+    u_qs, qs = solve_neo_hookean(nh, dofs, vals, u_lin, settings=NewtonSettings(rtol=1e-11, max_dt=0.125))
+    assert max(r["dt"] for r in qs["steps"] + qs["failed"]) <= 0.125 + 1e-12 and len(qs["steps"]) >= 8
+    np.testing.assert_allclose(u_qs, u_def, atol=1e-8 * np.abs(u_def).max())
+
+
+def test_stuck_and_converging_on_recorded_newton_steps():
+    """Histories recorded on pelvis cases (relative residuals, line-search steps)."""
+    # pelvis-quick c00-exp2, the full-load step (t 0.5 -> 1): damped and oscillating, then quadratic.
+    # It converged at 11 iterations; neither rule may stop it on the way.
+    res = [0.686, 0.779, 0.1506, 0.0645, 0.1337, 0.01778, 0.05136, 0.05893, 0.00646, 0.00426, 1.6055e-05]
+    alphas = [0.5, 1.0, 1.0, 0.25, 1.0, 0.125, 1.0, 1.0, 1.0, 1.0]
+    assert not any(stuck(res[:k + 1], alphas[:k], 3, 1 / 64) for k in range(len(alphas) + 1))
+    assert converging(res, alphas) and converging(res[:9], alphas[:8])   # 0.0589 -> 0.0065, then 4.3e-3 -> 1.6e-5
+    assert not converging(res[:8], alphas[:7])     # 0.0514 -> 0.0589: up
+    assert not converging(res[:7], alphas[:6])     # 0.0178 -> 0.0514 with alpha 1/8: up, not a full step
+    # a pelvis-v1 pressure draw's step from t = 0.875: flat at 1.42e-2 with steps of 1/256 to 1/512
+    flat = [0.09, 0.0143, 0.01421, 0.01420, 0.01419, 0.01419]
+    steps = [1.0, 1 / 256, 1 / 512, 1 / 256, 1 / 512]
+    assert not stuck(flat[:3], steps[:2], 3, 1 / 64)          # two tiny steps: not yet
+    assert not stuck(flat[:4], steps[:3], 3, 1 / 64)          # the full first step is among the last three
+    assert stuck(flat[:5], steps[:4], 3, 1 / 64)              # three tiny steps, down 0.7 %: stuck
+    assert not stuck([0.02, 0.015, 0.011, 0.008, 0.006], [1 / 128] * 4, 3, 1 / 64)   # tiny steps, 47 % down
+    assert not stuck(flat[:5], steps[:4], 0, 1 / 64)          # the rule off
 
 
 def test_load_steps_halve_when_the_linear_predictor_folds():
