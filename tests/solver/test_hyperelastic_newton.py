@@ -160,6 +160,30 @@ def test_max_dt_bounds_the_load_steps_and_the_path_reaches_the_same_equilibrium(
     np.testing.assert_allclose(u_qs, u_def, atol=1e-8 * np.abs(u_def).max())
 
 
+def test_one_problem_solved_twice_gives_the_same_field_to_the_bit():
+    """The AMG setups are seeded (solver.amg.AMG_SEED): the same problem takes the same Newton path.
+    Unseeded, the two fields below differed by 2.8e-12 mm (a 7^3 box has a one-level hierarchy, no
+    random estimate at all, hence the larger box)."""
+    from solver.amg import amg_hierarchy, node_blocked, rigid_body_modes
+    from solver.linsolve import SolverSettings
+
+    p, t = jittered_box(n=10)
+    lam, mu = fem.lame_parameters(30.0, 0.4)
+    dofs, vals = _twist(p, 1.2, 4.0)
+    K = fem.assemble_elasticity(p, t, lam, mu)
+    u_lin, _ = fem.solve_elasticity(K, np.zeros(K.shape[0]), dofs, vals, nodes=p)
+    free = np.setdiff1d(np.arange(K.shape[0]), dofs)
+    assert len(amg_hierarchy(K[free][:, free].tocsr(), rigid_body_modes(p)[free], SolverSettings(),
+                             node_blocked(free)).levels) >= 2   # so there is a spectral-radius estimate
+    nh = NeoHookean(p, t, lam, mu)
+    np.random.seed(1)
+    u1, i1 = solve_neo_hookean(nh, dofs, vals, u_lin)
+    np.random.seed(2)
+    u2, i2 = solve_neo_hookean(nh, dofs, vals, u_lin)
+    assert np.array_equal(u1, u2)
+    assert (i1["newton_iterations"], i1["cg_iterations"]) == (i2["newton_iterations"], i2["cg_iterations"])
+
+
 def test_stuck_and_converging_on_recorded_newton_steps():
     """Histories recorded on pelvis cases (relative residuals, line-search steps)."""
     # pelvis-quick c00-exp2, the full-load step (t 0.5 -> 1): damped and oscillating, then quadratic.
