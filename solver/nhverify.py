@@ -7,6 +7,11 @@
   level of the full run, and an observed rate >= 1.8 (always).
 - ``nh_small_load``: the neo-Hookean solution approaches the linear one as the load scale s -> 0,
   with |u_nh(s) - u_lin(s)| = O(s^2): fitted slope in [1.8, 2.2].
+- ``nh_path``: near the bladder wall's collapse a pressure case has more than one equilibrium, and
+  the one Newton reaches can depend on its path. pelvis-quick c00-exp2's pressure draws (draw 2 had
+  two runs reach equilibria 3.2 mm apart before the AMG setups were seeded) are solved with the
+  shipped settings and along a quasi-static path (load steps of at most 1/16); the two must agree to
+  ``PATH_TOL_MM`` at every node.
 """
 from __future__ import annotations
 
@@ -25,6 +30,11 @@ NH_L2_MAX = 0.005
 NH_RATE_MIN = 1.8
 PATCH_TOL = 1e-10
 SMALL_LOAD_SCALES = (0.2, 0.1, 0.05, 0.025)
+PATH_TOL_MM = 1e-3
+PATH_CASE = "pelvis-quick-c00-exp2"
+PATH_DRAWS_FULL = (0, 2)
+PATH_DRAWS_QUICK = (2,)
+PATH_MAX_DT = 1.0 / 16
 TIGHT = NewtonSettings(rtol=1e-12, step_rtol=1e-8, linear=fem.SolverSettings(maxiter=2000))
 
 
@@ -118,3 +128,38 @@ def small_load(seed: int = 0) -> dict:
     s_ = np.log([r["scale"] for r in rows])
     rate = float(np.polyfit(s_, np.log([r["rms_difference_mm"] for r in rows]), 1)[0])
     return {"passed": bool(1.8 <= rate <= 2.2), "rate": rate, "rate_range": [1.8, 2.2], "levels": rows}
+
+
+def path(quick: bool) -> dict:
+    """``PATH_CASE``'s pressure draws at its shipped mesh level: the shipped Newton settings against a
+    quasi-static path (load steps <= ``PATH_MAX_DT``); max |du| over the nodes <= ``PATH_TOL_MM``."""
+    from solver.anatomy import build_anatomy
+    from solver.levels import lame_per_element, solve_level
+    from solver.modelswitch import pressure_load_of, region_node_means
+    from solver.suites import redrawn, suite_scenes
+
+    base = next(sc for sc in suite_scenes(PATH_CASE.rsplit("-c", 1)[0]) if sc.case_id == PATH_CASE)
+    anat = build_anatomy(base)
+    rows = []
+    for draw in (PATH_DRAWS_QUICK if quick else PATH_DRAWS_FULL):
+        sc = base if draw == 0 else redrawn(base, draw, None)
+        sol = solve_level(sc, anat, sc.mesh.levels[-1])
+        m = sol.mesh
+        dofs, vals = sol.bc.fixed_dofs()
+        faces, p = pressure_load_of(sol)
+        nh = NeoHookean(m.nodes, m.tets, *lame_per_element(m, sc.materials))
+        shipped = NewtonSettings(linear=sc.solver_settings())
+        quasi = shipped.model_copy(update={"max_dt": PATH_MAX_DT, "first_dt_pressure": PATH_MAX_DT})
+        u = {}
+        row = {"case_id": PATH_CASE, "draw": draw, "dof": int(3 * m.n_nodes)}
+        for name, st in (("shipped", shipped), ("quasi_static", quasi)):
+            t0 = time.perf_counter()
+            u[name], info = solve_neo_hookean(nh, dofs, vals, sol.u, faces=faces, pressure=p, settings=st)
+            row[name] = {"load_steps": info["load_steps"], "failed_steps": info["failed_steps"],
+                         "newton_iterations": info["newton_iterations"], "time_s": time.perf_counter() - t0}
+        d = np.linalg.norm(u["shipped"] - u["quasi_static"], axis=1)
+        row.update(max_difference_mm=float(d.max()), mean_difference_mm=region_node_means(m, d))
+        rows.append(row)
+    worst = max(r["max_difference_mm"] for r in rows)
+    return {"passed": bool(worst <= PATH_TOL_MM), "max_difference_mm": worst, "tolerance_mm": PATH_TOL_MM,
+            "quasi_static_max_dt": PATH_MAX_DT, "draws": rows}

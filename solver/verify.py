@@ -206,11 +206,21 @@ def nonlinear_checks(quick: bool) -> list[Check]:
     return out
 
 
+def path_check(quick: bool) -> Check:
+    """``nh_path`` (solver.nhverify.path): a pressure case's equilibrium does not depend on Newton's path."""
+    from solver import nhverify
+
+    t = time.perf_counter()
+    res = nhverify.path(quick)
+    return Check("nh_path", bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t})
+
+
 def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = None) -> list[Check]:
     """All verification checks: Lamé, patch, neo-Hookean and, if ``experiments``, the experiments and truth checks."""
     checks = [lame_check(quick), patch_check()] + nonlinear_checks(quick)
     if experiments:
         checks += experiment_checks(quick, pelvis_plot)
+        checks.append(path_check(quick))
         from solver.verify_truth import truth_checks  # the truth's error bar (solver/verify_truth.py)
         checks += truth_checks(quick)
     return checks

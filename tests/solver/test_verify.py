@@ -184,3 +184,18 @@ def test_estimate_ratio_takes_each_regions_contraction():
     ratio, raw = estimate_ratios(est, {r: d[2][r]["mean"] for r in est}, C)
     assert ratio == pytest.approx({r: 1.0 for r in Fs}, rel=1e-12)
     assert raw == pytest.approx({r: 1.0 - F for r, F in Fs.items()}, rel=1e-12)
+
+
+def test_nh_path_check_solves_a_pressure_draw_both_ways_and_they_agree():
+    """``physreg verify``'s nh_path on pelvis-quick c00-exp2 draw 2 (the draw whose two unseeded runs
+    reached equilibria 3.2 mm apart): the shipped settings and a quasi-static path (steps <= 1/16)."""
+    from solver import nhverify
+
+    c = verify.path_check(quick=True)
+    assert c.name == "nh_path" and c.passed, c.figures
+    (row,) = c.figures["draws"]
+    assert row["draw"] == 2 and row["dof"] > 100_000
+    assert row["quasi_static"]["load_steps"] >= round(1 / nhverify.PATH_MAX_DT)   # it is quasi-static
+    assert row["shipped"]["load_steps"] < row["quasi_static"]["load_steps"]        # and the shipped path is not
+    assert c.figures["max_difference_mm"] == row["max_difference_mm"] <= nhverify.PATH_TOL_MM
+    assert set(row["mean_difference_mm"]) >= {"domain", "prostate", "bladder", "rectum"}
