@@ -185,7 +185,8 @@ def test_one_problem_solved_twice_gives_the_same_field_to_the_bit():
 
 
 def test_stuck_and_converging_on_recorded_newton_steps():
-    """Histories recorded on pelvis cases (relative residuals, line-search steps)."""
+    """Newton histories (relative residuals, line-search steps): one recorded on pelvis-quick, one
+    written after the description of a pelvis-v1 step (its values were not kept)."""
     # pelvis-quick c00-exp2, the full-load step (t 0.5 -> 1): damped and oscillating, then quadratic.
     # It converged at 11 iterations; neither rule may stop it on the way.
     res = [0.686, 0.779, 0.1506, 0.0645, 0.1337, 0.01778, 0.05136, 0.05893, 0.00646, 0.00426, 1.6055e-05]
@@ -194,7 +195,7 @@ def test_stuck_and_converging_on_recorded_newton_steps():
     assert converging(res, alphas) and converging(res[:9], alphas[:8])   # 0.0589 -> 0.0065, then 4.3e-3 -> 1.6e-5
     assert not converging(res[:8], alphas[:7])     # 0.0514 -> 0.0589: up
     assert not converging(res[:7], alphas[:6])     # 0.0178 -> 0.0514 with alpha 1/8: up, not a full step
-    # a pelvis-v1 pressure draw's step from t = 0.875: flat at 1.42e-2 with steps of 1/256 to 1/512
+    # like a pelvis-v1 pressure draw's step from t = 0.875: flat at 1.42e-2 with steps of 1/256 to 1/512
     flat = [0.09, 0.0143, 0.01421, 0.01420, 0.01419, 0.01419]
     steps = [1.0, 1 / 256, 1 / 512, 1 / 256, 1 / 512]
     assert not stuck(flat[:3], steps[:2], 3, 1 / 64)          # two tiny steps: not yet
