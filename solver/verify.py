@@ -197,22 +197,23 @@ def nonlinear_checks(quick: bool) -> list[Check]:
     """The neo-Hookean verification (solver.nhverify); each figure is named in its check."""
     from solver import nhverify
 
-    out = []
-    for name, fn in (("nh_patch_test", nhverify.patch), ("nh_sphere", lambda: nhverify.sphere(quick)),
-                     ("nh_small_load", nhverify.small_load)):
-        t = time.perf_counter()
-        res = fn()
-        out.append(Check(name, bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t}))
-    return out
+    return [_timed_check(name, fn) for name, fn in (
+        ("nh_patch_test", nhverify.patch), ("nh_sphere", lambda: nhverify.sphere(quick)),
+        ("nh_small_load", nhverify.small_load))]
 
 
 def path_check(quick: bool) -> Check:
     """``nh_path`` (solver.nhverify.path): a pressure case's equilibrium does not depend on Newton's path."""
     from solver import nhverify
 
+    return _timed_check("nh_path", lambda: nhverify.path(quick))
+
+
+def _timed_check(name: str, fn) -> Check:
+    """A Check from ``fn()``'s figures (its ``passed`` popped into the verdict) and its wall time."""
     t = time.perf_counter()
-    res = nhverify.path(quick)
-    return Check("nh_path", bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t})
+    res = fn()
+    return Check(name, bool(res.pop("passed")), {**res, "time_s": time.perf_counter() - t})
 
 
 def run_checks(quick: bool, experiments: bool = True, pelvis_plot: str | None = None) -> list[Check]:
